@@ -1,0 +1,36 @@
+# Two entry points: `make demo` and `make test`. Each creates .venv if needed and installs orad with the
+# pinned versions of requirements.lock (re-installing only when pyproject.toml or the lock change).
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: install demo test test-fast bench lock clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml requirements.lock
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[test]'
+	touch $(STAMP)
+
+# The main job on the embedded default dataset: train TD3+BC (2 seeds), evaluate, print a result table.
+demo: $(STAMP)
+	$(BIN)/orad train --dataset hopper-standin --steps 10000 --seeds 0,1 --out runs/demo
+	$(BIN)/orad eval runs/demo --episodes 10
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run.py
+
+# Refresh the pins after changing dependencies in pyproject.toml.
+lock:
+	$(BIN)/python -m pip freeze --exclude-editable | grep -v '^orad' > requirements.lock
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

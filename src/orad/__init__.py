@@ -1,0 +1,33 @@
+"""orad: Offline RL Attacks & Defenses.
+
+The Python API mirrors the CLI:
+
+    import orad
+    result = orad.train(orad.TrainConfig(dataset="hopper-standin", steps=10_000, seeds=(0, 1)), out="runs/demo")
+    policy = orad.load_policy("runs/demo")          # acts on raw observations
+    scores = orad.evaluate(policy, episodes=10)     # raw and D4RL-normalized returns
+"""
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "TrainConfig": "orad.train",
+    "train": "orad.train",
+    "TD3BCConfig": "orad.algos.td3bc",
+    "load_policy": "orad.policy",
+    "Policy": "orad.policy",
+    "evaluate": "orad.evaluate",
+    "load_dataset": "orad.data.registry",
+    "Dataset": "orad.data.dataset",
+    "OradError": "orad.errors",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):  # lazy: `import orad` stays fast (JAX and MuJoCo load only when used)
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'orad' has no attribute {name!r}")

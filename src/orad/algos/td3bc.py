@@ -1,0 +1,160 @@
+"""TD3+BC (Fujimoto & Gu, 2021, "A Minimalist Approach to Offline Reinforcement Learning").
+
+Policy evaluation (TD3's clipped double-Q with target policy smoothing):
+    y = r + gamma * (1 - done) * min_i Q'_i(s', clip(pi'(s') + clip(N(0, sigma), -c, c), -a_max, a_max))
+    J(Q) = sum_i E[(Q_i(s, a) - y)^2]
+Policy improvement, every `policy_freq` critic updates, with lambda = alpha / E|Q_1(s, pi(s))| (no gradient):
+    J(pi) = -lambda * E[Q_1(s, pi(s))] + E[(pi(s) - a)^2]
+followed by Polyak updates of both target networks with rate tau.
+
+One call of `update` performs `policy_freq` critic updates and one actor update. It is pure and jittable;
+the training loop scans it many times per host call and vmaps it over seeds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from orad import replay
+from orad.nets import CriticEnsemble, DeterministicActor
+from orad.options import option
+
+
+@dataclass(frozen=True)
+class TD3BCConfig:
+    """Hyperparameters of TD3+BC; defaults are the paper's (and sfujim/TD3_BC's)."""
+
+    alpha: float = option(2.5, "weight of the Q term against behaviour cloning (lambda = alpha / mean|Q|)")
+    actor_lr: float = option(3e-4, "Adam learning rate of the actor")
+    critic_lr: float = option(3e-4, "Adam learning rate of the critics")
+    batch_size: int = option(256, "transitions per mini-batch")
+    discount: float = option(0.99, "discount factor gamma")
+    tau: float = option(0.005, "Polyak rate of the target networks")
+    policy_noise: float = option(0.2, "std of the target policy smoothing noise")
+    noise_clip: float = option(0.5, "clip of the target policy smoothing noise")
+    policy_freq: int = option(2, "critic updates per actor and target update")
+    hidden: tuple[int, ...] = option((256, 256), "hidden layer widths of actor and critics")
+    max_action: float = option(1.0, "action bound; actions lie in [-max_action, max_action]")
+
+
+class TD3BCState(struct.PyTreeNode):
+    actor: Any
+    critic: Any
+    actor_target: Any
+    critic_target: Any
+    actor_opt: Any
+    critic_opt: Any
+    rng: jax.Array
+    step: jnp.ndarray  # critic updates done so far (the "gradient steps" a run is measured in)
+
+
+def _actor_net(config: TD3BCConfig, act_dim: int) -> DeterministicActor:
+    return DeterministicActor(config.hidden, act_dim, config.max_action)
+
+
+def _critic_net(config: TD3BCConfig) -> CriticEnsemble:
+    return CriticEnsemble(config.hidden, num=2)
+
+
+def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3BCState:
+    actor_key, critic_key, rng = jax.random.split(key, 3)
+    obs = jnp.zeros((1, obs_dim), jnp.float32)
+    act = jnp.zeros((1, act_dim), jnp.float32)
+    actor = _actor_net(config, act_dim).init(actor_key, obs)["params"]
+    critic = _critic_net(config).init(critic_key, obs, act)["params"]
+    return TD3BCState(
+        actor=actor,
+        critic=critic,
+        actor_target=actor,
+        critic_target=critic,
+        actor_opt=optax.adam(config.actor_lr).init(actor),
+        critic_opt=optax.adam(config.critic_lr).init(critic),
+        rng=rng,
+        step=jnp.zeros((), jnp.int32),
+    )
+
+
+def act(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+    """Deterministic action for normalized observations (..., obs_dim)."""
+    act_dim = jax.tree.leaves(actor_params)[-1].shape[-1]  # last Dense bias
+    return _actor_net(config, act_dim).apply({"params": actor_params}, obs)
+
+
+def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, noise_key: jax.Array):
+    act_dim = batch.action.shape[-1]
+    actor, critic = _actor_net(config, act_dim), _critic_net(config)
+    noise = jnp.clip(
+        config.policy_noise * jax.random.normal(noise_key, batch.action.shape), -config.noise_clip, config.noise_clip
+    )
+    next_action = jnp.clip(
+        actor.apply({"params": state.actor_target}, batch.next_obs) + noise, -config.max_action, config.max_action
+    )
+    target_q = critic.apply({"params": state.critic_target}, batch.next_obs, next_action).min(axis=0)
+    target = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * target_q)
+
+    def loss_fn(params):
+        q = critic.apply({"params": params}, batch.obs, batch.action)
+        return ((q - target) ** 2).mean(axis=1).sum(), q[0].mean()
+
+    (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
+    updates, critic_opt = optax.adam(config.critic_lr).update(grads, state.critic_opt, state.critic)
+    state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt, step=state.step + 1)
+    return state, loss, q_mean
+
+
+def _actor_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition):
+    act_dim = batch.action.shape[-1]
+    actor = _actor_net(config, act_dim)
+    # Only Q1 enters the actor loss: slice it out of the ensemble so Q2 is not evaluated at all.
+    q1_net = CriticEnsemble(config.hidden, num=1)
+    q1_params = jax.tree.map(lambda p: p[:1], state.critic)
+
+    def loss_fn(params):
+        pi = actor.apply({"params": params}, batch.obs)
+        q = q1_net.apply({"params": q1_params}, batch.obs, pi)[0]
+        lmbda = jax.lax.stop_gradient(config.alpha / jnp.abs(q).mean())
+        bc = ((pi - batch.action) ** 2).mean()
+        return -lmbda * q.mean() + bc, (bc, lmbda)
+
+    (loss, (bc, lmbda)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.actor)
+    updates, actor_opt = optax.adam(config.actor_lr).update(grads, state.actor_opt, state.actor)
+    actor_params = optax.apply_updates(state.actor, updates)
+    state = state.replace(
+        actor=actor_params,
+        actor_opt=actor_opt,
+        actor_target=optax.incremental_update(actor_params, state.actor_target, config.tau),
+        critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
+    )
+    return state, loss, bc, lmbda
+
+
+def update(config: TD3BCConfig, state: TD3BCState, data: replay.Transition) -> tuple[TD3BCState, dict]:
+    """`policy_freq` critic updates on fresh mini-batches, then one actor + target update on the last one."""
+    rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 1)
+    state = state.replace(rng=rng)
+    critic_losses, q_means = [], []
+    for i in range(config.policy_freq):
+        batch = replay.sample(data, keys[2 * i], config.batch_size)
+        state, loss, q_mean = _critic_step(config, state, batch, keys[2 * i + 1])
+        critic_losses.append(loss)
+        q_means.append(q_mean)
+    state, actor_loss, bc, lmbda = _actor_step(config, state, batch)
+    metrics = {
+        "critic_loss": jnp.mean(jnp.stack(critic_losses)),
+        "actor_loss": actor_loss,
+        "q_mean": jnp.mean(jnp.stack(q_means)),
+        "bc_term": bc,
+        "lambda": lmbda,
+    }
+    return state, metrics
+
+
+def steps_per_update(config: TD3BCConfig) -> int:
+    """Gradient (critic) steps one `update` call performs."""
+    return config.policy_freq

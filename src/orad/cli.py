@@ -1,0 +1,270 @@
+"""The `orad` command line: a thin layer that parses, calls the library and prints.
+
+Results go to stdout (a table, or JSON with --json); logs and progress go to stderr. Bad input of any kind
+(an option, a file, a run directory) ends with one `orad: error: ...` line and exit status 2, no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+
+from orad import __version__
+from orad.errors import OradError
+from orad.options import field_types
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+EPILOG_TRAIN = """\
+examples:
+  orad train --dataset hopper-standin --steps 10000 --seed 0 --out runs/demo
+  orad train --dataset ~/d4rl/walker2d_medium_replay-v2.hdf5 --seeds 0,1,2,3,4 --out runs/wmr
+  orad train --dataset mujoco/hopper/expert-v0 --steps 500000 --out runs/hopper-expert   # local Minari
+
+Running the same command again on an unfinished --out resumes from its last checkpoint (and says so);
+on a finished one it reports the result without training again.
+"""
+
+
+def _parse_int_tuple(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one integer")
+    return values
+
+
+def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
+    """One --option per dataclass field, typed, with the field's help text and default."""
+    types = field_types(cls)
+    for field in dataclasses.fields(cls):
+        if field.name in skip:
+            continue
+        kind = types[field.name]
+        flag = "--" + field.name.replace("_", "-")
+        origin = typing.get_origin(kind)
+        if origin is tuple:
+            converter, shown = _parse_int_tuple, ",".join(str(v) for v in field.default)
+        elif kind in (int, float, str):
+            converter, shown = kind, field.default
+        else:
+            continue
+        parser.add_argument(flag, dest=field.name, type=converter, default=None, metavar=field.name.upper(),
+                            help=f"{field.metadata.get('help', '')} (default: {shown})")
+
+
+def _config_from_args(cls: type, args: argparse.Namespace, **overrides):
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
+    return cls(**{**values, **overrides})
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, sort_keys=True))
+
+
+def _log(args):
+    quiet = getattr(args, "quiet", False)
+    return (lambda _msg: None) if quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
+
+
+# ---- data ---------------------------------------------------------------------------------------------
+
+def cmd_data_info(args) -> int:
+    from orad.data.registry import load_dataset
+
+    dataset, spec = load_dataset(args.path, args.env, log=_log(args))
+    info = {**dataset.summary(), "env": spec.name, "gym_id": spec.gym_id,
+            "return_normalized_mean": float(spec.normalized_score(dataset.episode_returns).mean())}
+    if args.json:
+        _print_json(info)
+    else:
+        width = max(len(k) for k in info)
+        for key, value in info.items():
+            print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    return 0
+
+
+def cmd_data_validate(args) -> int:
+    from orad.data.validate import validate_dataset
+
+    try:
+        report = validate_dataset(args.path, args.env, log=_log(args))
+    except OradError as err:
+        if args.json:
+            _print_json({"valid": False, "path": args.path, "error": str(err)})
+            return EXIT_BAD_INPUT
+        raise
+    if args.json:
+        _print_json(report)
+    else:
+        print(f"OK  {args.path}: {report['transitions']} transitions, {report['episodes']} episodes, {report['env']}")
+        for check in report["checks"]:
+            print(f"  ok    {check}")
+        for warning in report["warnings"]:
+            print(f"  warn  {warning}")
+    return 0
+
+
+def cmd_data_list(args) -> int:
+    from orad.data.registry import cached_path, dataset_names
+
+    rows = []
+    for name in dataset_names():
+        path = cached_path(name)
+        rows.append({"name": name, "built": path.is_file(), "path": str(path),
+                     "size_mb": round(path.stat().st_size / 1e6, 2) if path.is_file() else None})
+    if args.json:
+        _print_json(rows)
+    else:
+        print(f"{'name':<24} {'built':<6} {'size':>9}  path")
+        for r in rows:
+            size = f"{r['size_mb']:.1f} MB" if r["built"] else "-"
+            print(f"{r['name']:<24} {'yes' if r['built'] else 'no':<6} {size:>9}  {r['path']}")
+    return 0
+
+
+# ---- train / eval -------------------------------------------------------------------------------------
+
+def cmd_train(args) -> int:
+    from orad.algos import get_algorithm
+    from orad.train import TrainConfig, train
+
+    algo = get_algorithm(args.algo or "td3bc")
+    algo_config = _config_from_args(algo.config_cls, args)
+    seeds = args.seeds if args.seeds is not None else ((args.seed,) if args.seed is not None else None)
+    overrides = {"algo_config": algo_config}
+    if seeds is not None:
+        overrides["seeds"] = seeds
+    config = _config_from_args(TrainConfig, args, **overrides)
+    result = train(config, args.out, progress=not args.no_progress, log=_log(args))
+    summary = {"run_dir": str(result.run_dir), "steps": result.steps, "seeds": list(result.seeds),
+               "wall_clock_s": result.wall_clock_s, "updates_per_s": result.updates_per_s,
+               "resumed_from": result.resumed_from, "final_metrics": result.final_metrics}
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"run {result.run_dir}: {result.steps} steps x {len(result.seeds)} seed(s), "
+              f"{result.wall_clock_s:.1f} s training, {result.updates_per_s:.0f} updates/s")
+        for m in result.final_metrics:
+            print(f"  seed {m['seed']}: critic_loss {m['critic_loss']:.4g}  actor_loss {m['actor_loss']:.4g}  "
+                  f"q_mean {m['q_mean']:.4g}  bc_term {m['bc_term']:.4g}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from orad import fileio
+    from orad.evaluate import evaluate
+    from orad.policy import load_policy
+
+    policy = load_policy(args.run_dir)
+    result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed)
+    summary = {**result.summary(), "run_dir": args.run_dir, "env_seed": args.env_seed}
+    fileio.write_json(policy_dir_file(args.run_dir, f"eval_{args.episodes}ep_seed{args.env_seed}.json"), summary)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{result.env}: {result.returns.shape[1]} episodes per seed (env seeds {args.env_seed}+i)")
+        print(f"{'seed':>6} {'return':>10} {'normalized':>11} {'length':>8}")
+        for row in summary["per_seed"]:
+            print(f"{row['seed']:>6} {row['return_mean']:>10.1f} {row['normalized_mean']:>11.1f} {row['length_mean']:>8.0f}")
+        print(f"{'all':>6} {summary['return_mean']:>10.1f} {summary['normalized_mean']:>11.1f}"
+              f"   (D4RL-normalized: 0 random, 100 expert)")
+    return 0
+
+
+def policy_dir_file(run_dir: str, name: str):
+    from pathlib import Path
+
+    return Path(run_dir).expanduser() / name
+
+
+# ---- parser -------------------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    from orad.algos.td3bc import TD3BCConfig
+    from orad.train import TrainConfig
+
+    parser = argparse.ArgumentParser(
+        prog="orad",
+        description="Offline RL Attacks & Defenses: train offline RL policies on D4RL-style MuJoCo datasets, "
+        "evaluate them, and (in later versions) attack and defend them.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Run `orad COMMAND --help` for each command's options.",
+    )
+    parser.add_argument("--version", action="version", version=f"orad {__version__}")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    data = commands.add_parser("data", help="inspect, validate and list datasets",
+                               description="Inspect, validate and list offline datasets.")
+    data_commands = data.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
+    for name, func, text in (
+        ("info", cmd_data_info, "summary of a dataset: sizes, episodes, returns, normalized score"),
+        ("validate", cmd_data_validate, "check a dataset file for every problem orad can detect"),
+    ):
+        sub = data_commands.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".",
+                                       epilog="PATH is a dataset name (see `orad data list`), a D4RL-format .hdf5, "
+                                       "a .npz with the same arrays, a Minari dataset folder or a Minari id.")
+        sub.add_argument("path", metavar="PATH", help="dataset name or path")
+        sub.add_argument("--env", default=None, help="environment the data is for (default: from the file)")
+        sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
+        sub.set_defaults(func=func)
+    sub = data_commands.add_parser("list", help="named datasets and whether they are built",
+                                   description="Named datasets; each is built into $ORAD_HOME on first use.")
+    sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    sub.set_defaults(func=cmd_data_list)
+
+    train = commands.add_parser(
+        "train", help="train an offline RL policy (resumes an unfinished run)",
+        description="Train an offline RL algorithm on a dataset. Gradient steps run in compiled chunks; "
+        "several seeds train side by side as one vmapped program.",
+        epilog=EPILOG_TRAIN, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created; reused to resume)")
+    _add_dataclass_options(train, TrainConfig, skip=("seeds", "algo_config"))
+    train.add_argument("--seed", type=int, default=None, help="a single seed (default: 0)")
+    train.add_argument("--seeds", type=_parse_int_tuple, default=None, metavar="S1,S2,...",
+                       help="several seeds in one run, e.g. 0,1,2,3,4")
+    algo_options = train.add_argument_group("TD3+BC hyperparameters")
+    _add_dataclass_options(algo_options, TD3BCConfig)
+    train.add_argument("--json", action="store_true", help="print the result as JSON")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument("--quiet", action="store_true", help="no log lines on stderr")
+    train.set_defaults(func=cmd_train)
+
+    evaluation = commands.add_parser(
+        "eval", help="evaluate a trained run in its environment",
+        description="Run N episodes per seed of a trained run in parallel gymnasium v5 environments and report raw "
+        "returns and D4RL-normalized scores. Episode i starts from environment seed ENV_SEED + i, so results are "
+        "reproducible. The summary is also saved in RUN_DIR.",
+    )
+    evaluation.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
+    evaluation.add_argument("--episodes", type=int, default=10, help="episodes per seed (default: 10)")
+    evaluation.add_argument("--env-seed", type=int, default=12345, help="seed of the first episode (default: 12345)")
+    evaluation.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    evaluation.set_defaults(func=cmd_eval)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "train" and args.seed is not None and args.seeds is not None:
+        parser.error("give --seed or --seeds, not both")
+    try:
+        return args.func(args)
+    except OradError as err:
+        print(f"orad: error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("\norad: interrupted; run the same command again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

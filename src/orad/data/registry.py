@@ -1,0 +1,106 @@
+"""Where datasets come from: named datasets built into the cache on first use, or files given by path.
+
+`load_dataset("hopper-standin")` builds the named dataset into $ORAD_HOME/datasets (default
+~/.cache/orad/datasets) the first time and reads it afterwards. A path may be a D4RL-format `.hdf5`/`.h5`
+file, a `.npz` file or a local Minari dataset folder; a Minari id (`mujoco/hopper/expert-v0`) is looked up
+under $MINARI_DATASETS_PATH. The task is taken from the file's metadata, else from its name, else from the
+observation/action sizes when they fit one task only; it is always checked against those sizes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from collections.abc import Callable
+from pathlib import Path
+
+from orad.data import d4rl, minari, npz, standin
+from orad.data.dataset import Dataset
+from orad.envs import ENVS, EnvSpec, get_env, guess_env_from_text
+from orad.errors import DatasetError
+
+# name -> function(path) that writes the dataset there. Later issues register the D4RL-protocol datasets here.
+BUILDERS: dict[str, Callable[[Path], Path]] = {
+    standin.NAME: lambda path: standin.build(path),
+}
+
+_NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
+
+
+def orad_home() -> Path:
+    """Root of orad's cache ($ORAD_HOME, else $XDG_CACHE_HOME/orad, else ~/.cache/orad)."""
+    if os.environ.get("ORAD_HOME"):
+        return Path(os.environ["ORAD_HOME"]).expanduser()
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")).expanduser() / "orad"
+
+
+def dataset_names() -> list[str]:
+    return sorted(BUILDERS)
+
+
+def cached_path(name: str) -> Path:
+    if not _NAME_PATTERN.match(name):  # no separators or '..': a name never leaves the cache folder
+        raise DatasetError(f"invalid dataset name {name!r}")
+    return orad_home() / "datasets" / f"{name}.hdf5"
+
+
+def ensure_built(name: str, log: Callable[[str], None] = lambda _: None) -> Path:
+    path = cached_path(name)
+    if not path.is_file():
+        log(f"building dataset {name} into {path} (first use)")
+        try:
+            BUILDERS[name](path)
+        except PermissionError as err:
+            raise DatasetError(f"cannot write dataset {name} to {path.parent}: {err.strerror}; set ORAD_HOME") from None
+    return path
+
+
+def _read_path(path: Path, env: str | None) -> Dataset:
+    if path.is_dir():
+        if minari.is_minari_dir(path):
+            return minari.read(path, env)
+        raise DatasetError(f"{path}: a folder, but not a Minari dataset (no data/main_data.hdf5)")
+    if path.suffix == ".npz":
+        return npz.read(path, env)
+    return d4rl.read(path, env)
+
+
+def resolve_env(dataset: Dataset, env: str | None = None) -> EnvSpec:
+    """The task of a dataset: explicit > recorded in the file > named in the path > unique by sizes."""
+    if env:
+        spec = get_env(env)
+    elif dataset.env:
+        spec = get_env(dataset.env)
+    else:
+        spec = guess_env_from_text(Path(dataset.source).name) or guess_env_from_text(dataset.source)
+        if spec is None:
+            fits = [s for s in ENVS.values() if (s.obs_dim, s.act_dim) == (dataset.obs_dim, dataset.act_dim)]
+            if len(fits) != 1:
+                names = ", ".join(s.name for s in fits) or "none"
+                raise DatasetError(
+                    f"{dataset.source}: cannot tell which environment this dataset is for (sizes "
+                    f"{dataset.obs_dim}/{dataset.act_dim} fit: {names}); pass --env"
+                )
+            spec = fits[0]
+    dataset.check_env(spec)
+    return spec
+
+
+def load_dataset(name_or_path: str | os.PathLike, env: str | None = None, log=lambda _: None) -> tuple[Dataset, EnvSpec]:
+    """Load a dataset by name or path and resolve (and check) its task. See the module docstring."""
+    text = str(name_or_path)
+    path = Path(text).expanduser()
+    if text in BUILDERS:
+        dataset = d4rl.read(ensure_built(text, log), env)
+        dataset = dataclasses.replace(dataset, source=text)
+    elif path.exists():
+        dataset = _read_path(path, env)
+    elif minari.looks_like_id(text):
+        dataset = minari.read(text, env)
+    else:
+        raise DatasetError(
+            f"{text}: no such file and no dataset of that name; named datasets: {', '.join(dataset_names())} "
+            "(or give a path to a .hdf5, .npz or Minari dataset folder)"
+        )
+    return dataset, resolve_env(dataset, env)

@@ -1,0 +1,95 @@
+"""A trained policy that acts on raw environment observations.
+
+It bundles the actors of every seed of a run (stacked on a leading axis) with the observation normalization
+of the dataset they were trained on, so callers never normalize by hand:
+
+    policy = orad.load_policy("runs/demo")
+    action = policy(obs)                    # raw obs (obs_dim,) or (B, obs_dim), first seed
+    actions = policy.act_all_seeds(obs)     # obs (S, B, obs_dim) -> (S, B, act_dim)
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orad import checkpoint
+from orad.algos import Algorithm, get_algorithm
+from orad.envs import EnvSpec, get_env
+from orad.errors import RunDirError
+from orad.rundir import RunDir
+
+
+@dataclass(frozen=True, eq=False)
+class Policy:
+    algo: Algorithm
+    algo_config: Any
+    env: EnvSpec
+    seeds: tuple[int, ...]
+    actor_params: Any  # pytree, leading axis = seeds
+    obs_mean: np.ndarray
+    obs_std: np.ndarray
+
+    def normalize(self, obs):
+        return (obs - self.obs_mean) / self.obs_std
+
+    @functools.cached_property
+    def _act_all(self):
+        def act_all(params, obs):  # params (S, ...), obs (S, B, obs_dim)
+            obs = (obs - self.obs_mean) / self.obs_std
+            return jax.vmap(lambda p, o: self.algo.act(self.algo_config, p, o))(params, obs)
+
+        return jax.jit(act_all)
+
+    def act_all_seeds(self, obs: np.ndarray) -> np.ndarray:
+        """Actions of every seed's actor: raw obs (S, B, obs_dim) -> (S, B, act_dim)."""
+        return np.asarray(self._act_all(self.actor_params, jnp.asarray(obs, jnp.float32)))
+
+    def act(self, obs: np.ndarray, seed_index: int = 0) -> np.ndarray:
+        """Action of one seed's actor for raw obs (obs_dim,) or (B, obs_dim)."""
+        obs = np.asarray(obs, np.float32)
+        batch = obs.reshape(1, -1, self.env.obs_dim)
+        tiled = np.broadcast_to(batch, (len(self.seeds), *batch.shape[1:]))
+        return self.act_all_seeds(tiled)[seed_index].reshape(*obs.shape[:-1], -1)
+
+    __call__ = act
+
+
+def load_policy(run_dir: str | os.PathLike) -> Policy:
+    """The trained policy of a finished run directory."""
+    run = RunDir.at(run_dir)
+    if not run.path.is_dir():
+        raise RunDirError(f"{run.path}: no such run directory")
+    if not run.policy_file.is_file():
+        raise RunDirError(f"{run.path}: no trained policy (policy.msgpack missing; has the run finished?)")
+    from flax import serialization
+
+    meta = serialization.msgpack_restore(run.policy_file.read_bytes()).get("meta", {})
+    try:
+        algo = get_algorithm(meta["algo"])
+        env = get_env(meta["env"])
+        algo_config = algo.config_cls(**{
+            k: tuple(v) if isinstance(v, list) else v for k, v in meta["algo_config"].items()
+        })
+        seeds = tuple(int(s) for s in meta["seeds"])
+    except (KeyError, TypeError) as err:
+        raise RunDirError(f"{run.policy_file}: incomplete policy metadata ({err})") from None
+    template_state = jax.vmap(lambda k: algo.init(algo_config, k, env.obs_dim, env.act_dim))(
+        jnp.stack([jax.random.key(0)] * len(seeds))
+    )
+    params, _ = checkpoint.load(run.policy_file, algo.actor_params(template_state))
+    return Policy(
+        algo=algo,
+        algo_config=algo_config,
+        env=env,
+        seeds=seeds,
+        actor_params=params,
+        obs_mean=np.asarray(meta["obs_mean"], np.float32),
+        obs_std=np.asarray(meta["obs_std"], np.float32),
+    )
