@@ -11,12 +11,12 @@ The Python API mirrors the CLI:
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "TrainConfig": "orad.train",
-    "train": "orad.train",
+    "TrainConfig": "orad.training",
+    "train": "orad.training",
     "TD3BCConfig": "orad.algos.td3bc",
     "load_policy": "orad.policy",
     "Policy": "orad.policy",
-    "evaluate": "orad.evaluate",
+    "evaluate": "orad.evaluation",
     "load_dataset": "orad.data.registry",
     "Dataset": "orad.data.dataset",
     "OradError": "orad.errors",

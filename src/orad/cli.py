@@ -133,7 +133,7 @@ def cmd_data_list(args) -> int:
 
 def cmd_train(args) -> int:
     from orad.algos import get_algorithm
-    from orad.train import TrainConfig, train
+    from orad.training import TrainConfig, train
 
     algo = get_algorithm(args.algo or "td3bc")
     algo_config = _config_from_args(algo.config_cls, args)
@@ -159,7 +159,7 @@ def cmd_train(args) -> int:
 
 def cmd_eval(args) -> int:
     from orad import fileio
-    from orad.evaluate import evaluate
+    from orad.evaluation import evaluate
     from orad.policy import load_policy
 
     policy = load_policy(args.run_dir)
@@ -188,7 +188,7 @@ def policy_dir_file(run_dir: str, name: str):
 
 def build_parser() -> argparse.ArgumentParser:
     from orad.algos.td3bc import TD3BCConfig
-    from orad.train import TrainConfig
+    from orad.training import TrainConfig
 
     parser = argparse.ArgumentParser(
         prog="orad",

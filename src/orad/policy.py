@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad import checkpoint
+from orad import checkpoint, jaxsetup
 from orad.algos import Algorithm, get_algorithm
 from orad.envs import EnvSpec, get_env
 from orad.errors import RunDirError
@@ -63,6 +63,7 @@ class Policy:
 
 def load_policy(run_dir: str | os.PathLike) -> Policy:
     """The trained policy of a finished run directory."""
+    jaxsetup.configure()
     run = RunDir.at(run_dir)
     if not run.path.is_dir():
         raise RunDirError(f"{run.path}: no such run directory")

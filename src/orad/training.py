@@ -20,10 +20,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad import __version__, checkpoint, replay
+from orad import __version__, checkpoint, fileio, jaxsetup, replay
 from orad.algos import Algorithm, get_algorithm
 from orad.data.dataset import Dataset
 from orad.data.registry import load_dataset
+from orad.envs import get_env
 from orad.errors import ConfigError, OradError
 from orad.options import option
 from orad.rundir import RunDir
@@ -63,6 +64,8 @@ class TrainResult:
 
 def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
     algo = get_algorithm(config.algo)
+    if config.env:
+        get_env(config.env)  # an unknown name fails here, before any data is loaded or built
     algo_config = config.resolved_algo_config(algo)
     if not isinstance(algo_config, algo.config_cls):
         raise ConfigError(f"algo_config is a {type(algo_config).__name__}; {algo.name} needs a {algo.config_cls.__name__}")
@@ -144,6 +147,7 @@ def _progress_bar(total: int, initial: int, enabled: bool):
 def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print) -> TrainResult:
     """Train (or resume, or just report a finished run) into directory `out`. See the module docstring."""
     algo, algo_config = validate(config)
+    jaxsetup.configure()
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
     obs_mean, obs_std = dataset.observation_stats()
     run = RunDir.at(out)
@@ -214,8 +218,6 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
         "final_metrics": last_metrics,
         "orad_version": __version__,
     }
-    from orad import fileio
-
     fileio.write_json(run.result_file, result)
     log(f"finished: {step} steps x {len(config.seeds)} seed(s) in {elapsed:.1f} s "
         f"({result['updates_per_s']:.0f} updates/s); policy in {run.policy_file}")

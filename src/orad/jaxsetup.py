@@ -1,0 +1,26 @@
+"""Process-wide JAX settings orad relies on.
+
+Compiled programs are cached on disk ($ORAD_HOME/jax-cache) so that a resumed run, a second seed sweep or
+the next evaluation does not pay XLA's compile time again (about 6 s of a 12 s short run on 2 cores).
+Set JAX_COMPILATION_CACHE_DIR to use another folder, or ORAD_JAX_CACHE=0 to turn the cache off.
+"""
+
+from __future__ import annotations
+
+import os
+
+_configured = False
+
+
+def configure() -> None:
+    global _configured
+    if _configured:
+        return
+    _configured = True
+    import jax
+
+    from orad.data.registry import orad_home
+
+    if os.environ.get("ORAD_JAX_CACHE", "1") != "0" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", str(orad_home() / "jax-cache"))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
