@@ -43,13 +43,25 @@ def test_critic_loss_matches_the_td3_target(done):
     state = td3bc.init(config, jax.random.key(0), OBS, ACT)
     state = state.replace(actor_target=td3bc.init(config, jax.random.key(1), OBS, ACT).actor)
     batch = _data(8, done=done)
-    _, loss, _ = td3bc._critic_step(config, state, batch, jax.random.key(2))
+    target = td3bc.td_targets(config, state, batch, jax.random.key(2))
+    _, loss, _ = td3bc._critic_step(config, state, batch, target)
     next_a = jnp.clip(_pi(state.actor_target, batch.next_obs), -1, 1)
-    target = batch.reward + 0.99 * (1 - done) * _q(state.critic_target, batch.next_obs, next_a).min(axis=0)
-    expected = ((_q(state.critic, batch.obs, batch.action) - target) ** 2).mean(axis=1).sum()
+    expected_target = batch.reward + 0.99 * (1 - done) * _q(state.critic_target, batch.next_obs, next_a).min(axis=0)
+    np.testing.assert_allclose(target, expected_target, rtol=1e-5, atol=1e-6)
+    expected = ((_q(state.critic, batch.obs, batch.action) - expected_target) ** 2).mean(axis=1).sum()
     np.testing.assert_allclose(loss, expected, rtol=1e-5)
     if done:  # a terminal never bootstraps: the target is the reward alone
         np.testing.assert_allclose(target, batch.reward)
+
+
+def test_target_policy_noise_is_clipped():
+    config = dataclasses.replace(CONFIG, policy_noise=100.0, noise_clip=0.5, max_action=10.0)
+    state = td3bc.init(config, jax.random.key(0), OBS, ACT)
+    next_obs = _data(256).next_obs
+    smoothed = td3bc.smoothed_target_actions(config, state, next_obs, jax.random.key(1))
+    offset = smoothed - _pi(state.actor_target, next_obs) * 10.0
+    # Noise of scale 100 is clipped to +-0.5 per component: every offset sits at (almost exactly) a clip edge.
+    np.testing.assert_allclose(jnp.abs(offset), 0.5, atol=1e-5)
 
 
 def test_actor_loss_is_normalized_q_plus_behaviour_cloning():

@@ -11,6 +11,7 @@ import dataclasses
 import json
 import sys
 import typing
+from pathlib import Path
 
 from orad import __version__
 from orad.errors import OradError
@@ -165,7 +166,7 @@ def cmd_eval(args) -> int:
     policy = load_policy(args.run_dir)
     result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed)
     summary = {**result.summary(), "run_dir": args.run_dir, "env_seed": args.env_seed}
-    fileio.write_json(policy_dir_file(args.run_dir, f"eval_{args.episodes}ep_seed{args.env_seed}.json"), summary)
+    fileio.write_json(Path(args.run_dir).expanduser() / f"eval_{args.episodes}ep_seed{args.env_seed}.json", summary)
     if args.json:
         _print_json(summary)
     else:
@@ -176,12 +177,6 @@ def cmd_eval(args) -> int:
         print(f"{'all':>6} {summary['return_mean']:>10.1f} {summary['normalized_mean']:>11.1f}"
               f"   (D4RL-normalized: 0 random, 100 expert)")
     return 0
-
-
-def policy_dir_file(run_dir: str, name: str):
-    from pathlib import Path
-
-    return Path(run_dir).expanduser() / name
 
 
 # ---- parser -------------------------------------------------------------------------------------------

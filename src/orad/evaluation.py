@@ -50,6 +50,8 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     """Run `episodes` episodes per seed of `policy`; returns raw and D4RL-normalized scores."""
     if not isinstance(episodes, int) or episodes <= 0:
         raise ConfigError(f"--episodes must be a positive integer (got {episodes!r})")
+    if not isinstance(env_seed, int) or env_seed < 0:
+        raise ConfigError(f"--env-seed must be a non-negative integer (got {env_seed!r})")
     spec = policy.env
     n_seeds = len(policy.seeds)
     horizon = max_steps or spec.max_episode_steps

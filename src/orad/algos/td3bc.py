@@ -82,21 +82,30 @@ def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3
 
 def act(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """Deterministic action for normalized observations (..., obs_dim)."""
-    act_dim = jax.tree.leaves(actor_params)[-1].shape[-1]  # last Dense bias
+    act_dim = jax.tree.leaves(actor_params)[-1].shape[-1]  # the bias of the last layer
     return _actor_net(config, act_dim).apply({"params": actor_params}, obs)
 
 
-def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, noise_key: jax.Array):
-    act_dim = batch.action.shape[-1]
-    actor, critic = _actor_net(config, act_dim), _critic_net(config)
-    noise = jnp.clip(
-        config.policy_noise * jax.random.normal(noise_key, batch.action.shape), -config.noise_clip, config.noise_clip
-    )
-    next_action = jnp.clip(
-        actor.apply({"params": state.actor_target}, batch.next_obs) + noise, -config.max_action, config.max_action
-    )
-    target_q = critic.apply({"params": state.critic_target}, batch.next_obs, next_action).min(axis=0)
-    target = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * target_q)
+def smoothed_target_actions(config: TD3BCConfig, state: TD3BCState, next_obs: jnp.ndarray, key: jax.Array):
+    """TD3's target policy smoothing: clip(pi'(s') + clip(N(0, sigma), -c, c), -a_max, a_max)."""
+    pi_next = _actor_net(config, state_act_dim(state)).apply({"params": state.actor_target}, next_obs)
+    noise = jnp.clip(config.policy_noise * jax.random.normal(key, pi_next.shape), -config.noise_clip, config.noise_clip)
+    return jnp.clip(pi_next + noise, -config.max_action, config.max_action)
+
+
+def td_targets(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, noise_key: jax.Array) -> jnp.ndarray:
+    """y = r + gamma (1 - done) min_i Q'_i(s', a~'); no gradient flows through it."""
+    next_action = smoothed_target_actions(config, state, batch.next_obs, noise_key)
+    target_q = _critic_net(config).apply({"params": state.critic_target}, batch.next_obs, next_action).min(axis=0)
+    return jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * target_q)
+
+
+def state_act_dim(state: TD3BCState) -> int:
+    return jax.tree.leaves(state.actor)[-1].shape[-1]  # the bias of the actor's last layer
+
+
+def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, target: jnp.ndarray):
+    critic = _critic_net(config)
 
     def loss_fn(params):
         q = critic.apply({"params": params}, batch.obs, batch.action)
@@ -135,13 +144,22 @@ def _actor_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition
 
 
 def update(config: TD3BCConfig, state: TD3BCState, data: replay.Transition) -> tuple[TD3BCState, dict]:
-    """`policy_freq` critic updates on fresh mini-batches, then one actor + target update on the last one."""
-    rng, *keys = jax.random.split(state.rng, 2 * config.policy_freq + 1)
+    """`policy_freq` critic updates on fresh mini-batches, then one actor + target update on the last one.
+
+    The target networks only move at the actor step, so the TD targets of all `policy_freq` critic mini-batches
+    are computed up front in one forward pass over policy_freq * batch_size rows: the same numbers as computing
+    them step by step, with wider (faster) matrix products.
+    """
+    rng, sample_key, noise_key = jax.random.split(state.rng, 3)
     state = state.replace(rng=rng)
+    n, b = config.policy_freq, config.batch_size
+    batches = replay.sample(data, sample_key, n * b)
+    targets = td_targets(config, state, batches, noise_key).reshape(n, b)
+    batches = jax.tree.map(lambda x: x.reshape(n, b, *x.shape[1:]), batches)
     critic_losses, q_means = [], []
-    for i in range(config.policy_freq):
-        batch = replay.sample(data, keys[2 * i], config.batch_size)
-        state, loss, q_mean = _critic_step(config, state, batch, keys[2 * i + 1])
+    for i in range(n):
+        batch = jax.tree.map(lambda x: x[i], batches)
+        state, loss, q_mean = _critic_step(config, state, batch, targets[i])
         critic_losses.append(loss)
         q_means.append(q_mean)
     state, actor_loss, bc, lmbda = _actor_step(config, state, batch)
