@@ -63,3 +63,30 @@ class CriticEnsemble(nn.Module):
             axis_size=self.num,
         )
         return ensemble(self.hidden)(obs, action)
+
+
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # rlkit's clamp for SAC's tanh-Gaussian policy
+
+
+class TanhGaussianActor(nn.Module):
+    """SAC's policy: a = tanh(u), u ~ N(mean(s), std(s)); obs (..., o) -> (mean, log_std), each (..., act_dim)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+        out = MLP(self.hidden, 2 * self.act_dim)(obs)
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+def tanh_gaussian_sample(mean: jnp.ndarray, log_std: jnp.ndarray, key) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """Reparameterized sample a = tanh(mean + std * eps) and its log-density (change of variables included)."""
+    import jax
+
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    log_prob_u = (-0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)).sum(-1)
+    # log(1 - tanh(u)^2) written stably as 2 * (log 2 - u - softplus(-2u)).
+    log_det = (2.0 * (jnp.log(2.0) - u - nn.softplus(-2.0 * u))).sum(-1)
+    return jnp.tanh(u), log_prob_u - log_det
