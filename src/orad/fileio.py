@@ -45,3 +45,18 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> None:
 
 def write_json(path: str | os.PathLike, obj) -> None:
     write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def truncate_jsonl(path: str | os.PathLike, max_step: int, key: str = "step") -> None:
+    """Keep the complete lines of a JSONL log whose `key` is at most `max_step` (a resumed run restarts there)."""
+    path = Path(path)
+    if not path.is_file():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line).get(key, 0) <= max_step:
+                kept.append(line + "\n")
+        except ValueError:
+            continue  # a line cut short by a kill
+    write_bytes(path, "".join(kept).encode())

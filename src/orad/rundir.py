@@ -103,8 +103,7 @@ class RunDir:
 
     def truncate_metrics(self, step: int) -> None:
         """Keep only metrics up to `step` (the checkpoint a resumed run restarts from), so none repeat."""
-        rows = [r for r in self.read_metrics() if r.get("step", 0) <= step]
-        fileio.write_bytes(self.metrics_file, "".join(json.dumps(r) + "\n" for r in rows).encode())
+        fileio.truncate_jsonl(self.metrics_file, step)
 
 
 def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:

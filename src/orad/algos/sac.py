@@ -69,16 +69,19 @@ def act_dim_of(actor_params: Any) -> int:
     return jax.tree.leaves(actor_params)[-1].shape[-1] // 2  # the last layer outputs mean and log_std
 
 
+def gaussian_params(config: SACConfig, actor_params: Any, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(mean, log_std) of the pre-tanh Gaussian."""
+    return TanhGaussianActor(config.hidden, act_dim_of(actor_params)).apply({"params": actor_params}, obs)
+
+
 def sample_action(config: SACConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array):
     """Stochastic behaviour action and its log-probability, as D4RL records them."""
-    mean, log_std = TanhGaussianActor(config.hidden, act_dim_of(actor_params)).apply({"params": actor_params}, obs)
-    return tanh_gaussian_sample(mean, log_std, key)
+    return tanh_gaussian_sample(*gaussian_params(config, actor_params, obs), key)
 
 
 def act(config: SACConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """Deterministic (mean) action."""
-    mean, _ = TanhGaussianActor(config.hidden, act_dim_of(actor_params)).apply({"params": actor_params}, obs)
-    return jnp.tanh(mean)
+    return jnp.tanh(gaussian_params(config, actor_params, obs)[0])
 
 
 def update(config: SACConfig, state: SACState, batch: replay.Transition) -> tuple[SACState, dict]:

@@ -1,0 +1,193 @@
+"""Online SAC training of behaviour policies, resumable at any point, with snapshots along the way.
+
+The loop follows rlkit (which D4RL used): collect `steps_per_loop` environment steps with the current
+stochastic policy, then do as many gradient updates (one compiled `lax.scan`) on mini-batches from the replay
+buffer; the first `warmup_steps` steps use uniform random actions. Every `snapshot_every` steps the actor is
+saved (small, float16: these are the behaviour policies the zoo is made of) and scored on a few stochastic
+episodes; every `checkpoint_every` steps the whole state (networks, optimizers, temperature, replay buffer,
+RNG states, counters) is written atomically, so a run killed at any moment resumes from there. On resume the
+interrupted episode is not continued: a new one starts (the environment's internal state is not saved).
+
+    RUN_DIR/sac_state.msgpack   SAC state + counters        RUN_DIR/buffer.npz     replay buffer (filled part)
+    RUN_DIR/snapshots/step_XXXXXXXX.msgpack                  RUN_DIR/snapshots.jsonl  step, stochastic return
+    RUN_DIR/metrics.jsonl       losses, alpha, episode returns per loop
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orad import checkpoint, fileio, jaxsetup, replay
+from orad.algos import sac
+from orad.envs import EnvSpec, get_env, make_env
+from orad.errors import ConfigError
+from orad.options import option
+
+
+@dataclass(frozen=True)
+class OnlineSACConfig:
+    env: str = option("hopper", "environment to learn")
+    total_steps: int = option(1_000_000, "environment steps (= gradient updates after warm-up)")
+    seed: int = option(0, "seed of networks, actions and environment resets")
+    warmup_steps: int = option(1_000, "initial steps with uniform random actions, before any update")
+    steps_per_loop: int = option(1_000, "environment steps, then as many updates, per loop")
+    buffer_size: int = option(1_000_000, "replay buffer capacity")
+    snapshot_every: int = option(10_000, "steps between actor snapshots (the zoo's path)")
+    snapshot_episodes: int = option(5, "stochastic episodes scoring each snapshot")
+    checkpoint_every: int = option(50_000, "steps between full checkpoints (buffer included)")
+    sac: sac.SACConfig = option(sac.SACConfig(), "SAC hyperparameters")
+
+    def validate(self) -> EnvSpec:
+        spec = get_env(self.env)
+        for name in ("total_steps", "steps_per_loop", "buffer_size", "snapshot_every", "checkpoint_every",
+                     "snapshot_episodes"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"--{name.replace('_', '-')} must be positive (got {getattr(self, name)})")
+        for name in ("snapshot_every", "checkpoint_every", "warmup_steps", "total_steps"):
+            if getattr(self, name) % self.steps_per_loop:
+                raise ConfigError(f"--{name.replace('_', '-')} must be a multiple of --steps-per-loop")
+        return spec
+
+
+class ReplayBuffer:
+    """A ring buffer in host memory; `device_view` hands the filled part to jitted code."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.capacity, self.size, self.cursor = capacity, 0, 0
+        self.arrays = {
+            "obs": np.zeros((capacity, obs_dim), np.float32),
+            "action": np.zeros((capacity, act_dim), np.float32),
+            "reward": np.zeros((capacity,), np.float32),
+            "next_obs": np.zeros((capacity, obs_dim), np.float32),
+            "done": np.zeros((capacity,), np.float32),
+        }
+
+    def add(self, obs, action, reward, next_obs, done) -> None:
+        i = self.cursor
+        for key, value in zip(self.arrays, (obs, action, reward, next_obs, done)):
+            self.arrays[key][i] = value
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def device_view(self) -> replay.Transition:
+        return replay.Transition(**{k: jnp.asarray(v[: self.size]) for k, v in self.arrays.items()})
+
+    def save(self, path: Path) -> None:
+        with fileio.atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, size=self.size, cursor=self.cursor, **{k: v[: self.size] for k, v in self.arrays.items()})
+
+    def load(self, path: Path) -> None:
+        with np.load(path, allow_pickle=False) as f:
+            self.size, self.cursor = int(f["size"]), int(f["cursor"])
+            for key in self.arrays:
+                self.arrays[key][: self.size] = f[key]
+
+
+def _update_loop(config: sac.SACConfig):
+    def run(state, data, n_updates: int):
+        def body(s, _):
+            rng, key = jax.random.split(s.rng)
+            batch = replay.sample(data, key, config.batch_size)
+            return sac.update(config, s.replace(rng=rng), batch)
+
+        state, metrics = jax.lax.scan(body, state, None, length=n_updates)
+        return state, jax.tree.map(lambda m: m.mean(), metrics)
+
+    return jax.jit(run, static_argnums=2)
+
+
+def snapshot_params(params):
+    """Actor parameters as stored in the zoo: float16 (half the size; the stored policy *is* the behaviour)."""
+    return jax.tree.map(lambda p: np.asarray(p, np.float16), params)
+
+
+def stochastic_return(config: sac.SACConfig, params, spec: EnvSpec, episodes: int, seed: int) -> tuple[float, float]:
+    """Mean and std of the return of the stochastic policy over `episodes` episodes (D4RL's behaviour)."""
+    from orad.data.rollout import rollout_returns
+
+    returns = rollout_returns(config, params, spec, episodes, seed)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print) -> Path:
+    spec = config.validate()
+    jaxsetup.configure()
+    out = Path(out)
+    (out / "snapshots").mkdir(parents=True, exist_ok=True)
+    state_file, buffer_file = out / "sac_state.msgpack", out / "buffer.npz"
+    env = make_env(spec)
+    buffer = ReplayBuffer(config.buffer_size, spec.obs_dim, spec.act_dim)
+    state = sac.init(config.sac, jax.random.key(config.seed), spec.obs_dim, spec.act_dim)
+    rng = np.random.default_rng(config.seed)
+    step, episodes, elapsed = 0, 0, 0.0
+    if state_file.is_file() and buffer_file.is_file():
+        state, meta = checkpoint.load(state_file, state)
+        step, episodes, elapsed = int(meta["step"]), int(meta["episodes"]), float(meta["elapsed_s"])
+        rng.bit_generator.state = json.loads(meta["numpy_rng"])
+        buffer.load(buffer_file)
+        for log_file in ("metrics.jsonl", "snapshots.jsonl"):
+            fileio.truncate_jsonl(out / log_file, step)
+        log(f"resuming online SAC on {spec.gym_id} from step {step}/{config.total_steps}")
+    else:
+        fileio.write_json(out / "config.json", _jsonable(config))
+    updates = _update_loop(config.sac)
+    # One small jitted call per step gives the Gaussian's parameters; the noise comes from the numpy RNG
+    # (checkpointed), which avoids building a PRNG key per environment step.
+    gaussian = jax.jit(lambda p, o: sac.gaussian_params(config.sac, p, o))
+    obs, _ = env.reset(seed=config.seed * 1_000_003 + episodes)
+    episode_return, recent_returns = 0.0, []
+    while step < config.total_steps:
+        started = time.perf_counter()
+        for _ in range(config.steps_per_loop):
+            if step < config.warmup_steps:
+                action = rng.uniform(-1.0, 1.0, spec.act_dim).astype(np.float32)
+            else:
+                mean, log_std = (np.asarray(x) for x in gaussian(state.actor, jnp.asarray(obs, jnp.float32)))
+                action = np.tanh(mean + np.exp(log_std) * rng.standard_normal(spec.act_dim)).astype(np.float32)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            buffer.add(obs, action, reward, next_obs, float(terminated))
+            episode_return += reward
+            step += 1
+            obs = next_obs
+            if terminated or truncated:
+                episodes += 1
+                recent_returns = (recent_returns + [episode_return])[-10:]
+                episode_return = 0.0
+                obs, _ = env.reset(seed=config.seed * 1_000_003 + episodes)
+        metrics = {}
+        if step >= config.warmup_steps:
+            state, metrics = updates(state, buffer.device_view(), config.steps_per_loop)
+            metrics = {k: float(v) for k, v in metrics.items()}
+        elapsed += time.perf_counter() - started
+        row = {"step": step, "episodes": episodes, "recent_return": float(np.mean(recent_returns or [0.0])),
+               "steps_per_s": config.steps_per_loop / (time.perf_counter() - started), "elapsed_s": elapsed, **metrics}
+        with open(out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if step % config.snapshot_every == 0:
+            params = snapshot_params(state.actor)
+            checkpoint.save(out / "snapshots" / f"step_{step:08d}.msgpack", params, {"step": step})
+            mean, std = stochastic_return(config.sac, params, spec, config.snapshot_episodes, seed=10_000 + step)
+            with open(out / "snapshots.jsonl", "a") as f:
+                f.write(json.dumps({"step": step, "return_mean": mean, "return_std": std}) + "\n")
+            log(f"step {step}: snapshot return {mean:.0f} +- {std:.0f} (last 10 train episodes "
+                f"{row['recent_return']:.0f}), {row['steps_per_s']:.0f} steps/s")
+        if step % config.checkpoint_every == 0 or step == config.total_steps:
+            buffer.save(buffer_file)
+            checkpoint.save(state_file, state, {"step": step, "episodes": episodes, "elapsed_s": elapsed,
+                                                "numpy_rng": json.dumps(rng.bit_generator.state)})
+    (out / "done").write_text(f"{step}\n")
+    return out
+
+
+def _jsonable(obj):
+    return {f.name: (_jsonable(v) if dataclasses.is_dataclass(v := getattr(obj, f.name)) else
+                     list(v) if isinstance(v, tuple) else v) for f in dataclasses.fields(obj)}

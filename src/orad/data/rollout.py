@@ -1,0 +1,110 @@
+"""Batched stochastic rollouts of a SAC behaviour policy: datasets, snapshot scores and reference returns.
+
+`n_envs` environments step in lockstep with one jitted policy call per step. Everything random is derived
+from the seed (environment reset seeds per slot and episode, action noise per step via `fold_in`), so the same
+call gives the same arrays, bit for bit, on one machine. Each slot produces a contiguous stream of episodes;
+the streams are concatenated slot by slot; a stream's unfinished last episode ends with a timeout (a cut),
+never a terminal, as in D4RL.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orad.algos import sac
+from orad.envs import EnvSpec, make_env
+
+KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "qpos", "qvel",
+        "action_log_probs")
+
+
+def _policy_fn(config: sac.SACConfig):
+    @jax.jit
+    def policy(params, obs, key):
+        params = jax.tree.map(lambda p: p.astype(jnp.float32), params)
+        return sac.sample_action(config, params, obs, key)
+
+    return policy
+
+
+def _reset_seed(seed: int, slot: int, episode: int) -> int:
+    return (seed * 1_000 + slot) * 100_000 + episode
+
+
+def collect(
+    config: sac.SACConfig,
+    params,
+    spec: EnvSpec,
+    transitions: int,
+    seed: int,
+    n_envs: int = 32,
+    on_progress: Callable[[int], None] = lambda _: None,
+) -> dict[str, np.ndarray]:
+    """`transitions` rows of D4RL-format data from the stochastic policy `params`."""
+    n_envs = max(1, min(n_envs, transitions))
+    per_slot = -(-transitions // n_envs)
+    envs = [make_env(spec) for _ in range(n_envs)]
+    episode_index = np.zeros(n_envs, np.int64)
+    obs = np.stack([env.reset(seed=_reset_seed(seed, j, 0))[0] for j, env in enumerate(envs)]).astype(np.float32)
+    streams = {k: [] for k in KEYS}
+    policy = _policy_fn(config)
+    base_key = jax.random.key(seed)
+    for t in range(per_slot):
+        actions, log_probs = policy(params, jnp.asarray(obs), jax.random.fold_in(base_key, t))
+        actions, log_probs = np.asarray(actions), np.asarray(log_probs)
+        row = {k: np.zeros((n_envs, *shape), dtype) for k, shape, dtype in (
+            ("next_observations", (spec.obs_dim,), np.float32), ("rewards", (), np.float32),
+            ("terminals", (), bool), ("timeouts", (), bool), ("qpos", (envs[0].unwrapped.data.qpos.size,), np.float32),
+            ("qvel", (envs[0].unwrapped.data.qvel.size,), np.float32))}
+        new_obs = np.empty_like(obs)
+        for j, env in enumerate(envs):
+            data = env.unwrapped.data
+            row["qpos"][j], row["qvel"][j] = data.qpos, data.qvel
+            next_obs, reward, terminated, truncated, _ = env.step(actions[j])
+            row["next_observations"][j], row["rewards"][j] = next_obs, reward
+            row["terminals"][j] = terminated
+            row["timeouts"][j] = (truncated or t == per_slot - 1) and not terminated
+            if terminated or truncated:
+                episode_index[j] += 1
+                next_obs, _ = env.reset(seed=_reset_seed(seed, j, int(episode_index[j])))
+            new_obs[j] = next_obs
+        for key, value in (("observations", obs), ("actions", actions), ("action_log_probs", log_probs)):
+            streams[key].append(value)
+        for key, value in row.items():
+            streams[key].append(value)
+        obs = new_obs
+        on_progress(n_envs)
+    for env in envs:
+        env.close()
+    # (per_slot, n_envs, ...) -> slot-major streams -> cut to the requested size.
+    out = {k: np.stack(v, axis=1).reshape(n_envs * per_slot, *np.asarray(v[0]).shape[1:])[:transitions]
+           for k, v in streams.items()}
+    if not out["terminals"][-1]:
+        out["timeouts"][-1] = True
+    return out
+
+
+def rollout_returns(config: sac.SACConfig, params, spec: EnvSpec, episodes: int, seed: int) -> np.ndarray:
+    """Returns of `episodes` full episodes of the stochastic policy, all run in parallel."""
+    envs = [make_env(spec) for _ in range(episodes)]
+    obs = np.stack([env.reset(seed=_reset_seed(seed, j, 0))[0] for j, env in enumerate(envs)]).astype(np.float32)
+    returns = np.zeros(episodes)
+    alive = np.ones(episodes, bool)
+    policy = _policy_fn(config)
+    base_key = jax.random.key(seed)
+    t = 0
+    while alive.any():
+        actions = np.asarray(policy(params, jnp.asarray(obs), jax.random.fold_in(base_key, t))[0])
+        for j in np.flatnonzero(alive):
+            next_obs, reward, terminated, truncated, _ = envs[j].step(actions[j])
+            obs[j] = next_obs
+            returns[j] += reward
+            alive[j] = not (terminated or truncated)
+        t += 1
+    for env in envs:
+        env.close()
+    return returns
