@@ -113,20 +113,97 @@ def cmd_data_validate(args) -> int:
 
 
 def cmd_data_list(args) -> int:
-    from orad.data.registry import cached_path, dataset_names
+    from orad.data.registry import cached_path, dataset_names, expected_size
 
     rows = []
     for name in dataset_names():
         path = cached_path(name)
-        rows.append({"name": name, "built": path.is_file(), "path": str(path),
+        rows.append({"name": name, "transitions": expected_size(name), "built": path.is_file(), "path": str(path),
                      "size_mb": round(path.stat().st_size / 1e6, 2) if path.is_file() else None})
     if args.json:
         _print_json(rows)
     else:
-        print(f"{'name':<24} {'built':<6} {'size':>9}  path")
+        print(f"{'name':<28} {'transitions':>11} {'built':<6} {'file':>9}  path")
         for r in rows:
             size = f"{r['size_mb']:.1f} MB" if r["built"] else "-"
-            print(f"{r['name']:<24} {'yes' if r['built'] else 'no':<6} {size:>9}  {r['path']}")
+            count = f"{r['transitions']:,}" if r["transitions"] else "no zoo yet"
+            print(f"{r['name']:<28} {count:>11} {'yes' if r['built'] else 'no':<6} {size:>9}  {r['path']}")
+    return 0
+
+
+def cmd_data_build(args) -> int:
+    import time
+
+    from orad.data import builder, minari
+    from orad.data.registry import build_progress, cached_path, ensure_built
+    from orad.zoo import sha256_of
+
+    started = time.perf_counter()
+    if args.out or args.transitions or args.seed:
+        if args.name not in builder.NAMES:
+            builder.parse_name(args.name)  # raises with the list of valid names
+        path = Path(args.out or cached_path(f"{args.name}-n{args.transitions or 'full'}-s{args.seed}")).expanduser()
+        with build_progress(args.name, not args.no_progress) as bar:
+            builder.build(args.name, path, transitions=args.transitions, seed=args.seed, progress=bar)
+    else:
+        path = cached_path(args.name)
+        if path.is_file() and args.force:
+            path.unlink()
+        path = ensure_built(args.name, log=_log(args), progress=not args.no_progress)
+    seconds = time.perf_counter() - started
+    from orad.data.d4rl import read
+
+    dataset = read(path)
+    info = {"name": args.name, "path": str(path), "sha256": sha256_of(path), "transitions": dataset.size,
+            "episodes": int(len(dataset.episode_lengths)), "seconds": seconds}
+    if args.minari:
+        info["minari"] = str(minari.write(dataset, f"orad/{dataset.env}/{args.name.split('-', 1)[1]}-v0"))
+    if args.json:
+        _print_json(info)
+    else:
+        print(f"{args.name}: {info['transitions']} transitions, {info['episodes']} episodes -> {path}")
+        print(f"  sha256 {info['sha256']}  ({seconds:.1f} s)")
+        if args.minari:
+            print(f"  Minari copy: {info['minari']}")
+    return 0
+
+
+# ---- zoo ----------------------------------------------------------------------------------------------
+
+def cmd_zoo_train(args) -> int:
+    from orad.data.online_sac import OnlineSACConfig, train_online_sac
+
+    config = _config_from_args(OnlineSACConfig, args, env=args.env)
+    out = train_online_sac(config, args.out, log=_log(args))
+    print(f"online SAC run in {out}; export it into the zoo with `orad zoo export {out}`")
+    return 0
+
+
+def cmd_zoo_export(args) -> int:
+    from orad.zoo.export import export_run
+
+    entry = export_run(args.run_dir, episodes=args.episodes, log=_log(args))
+    if args.json:
+        _print_json(entry)
+    return 0
+
+
+def cmd_zoo_list(args) -> int:
+    from orad.zoo import load_manifest
+
+    envs = load_manifest().get("envs", {})
+    rows = [{"env": env, "level": level, "step": p["step"], "return_mean": p["return_mean"],
+             "return_std": p["return_std"], "episodes": p["episodes"]}
+            for env, entry in envs.items() for level, p in entry["policies"].items()]
+    if args.json:
+        _print_json(rows)
+    elif not rows:
+        print("the zoo is empty")
+    else:
+        print(f"{'env':<12} {'level':<8} {'step':>9} {'return (stochastic, mean +- std)':>34}")
+        for r in rows:
+            print(f"{r['env']:<12} {r['level']:<8} {r['step']:>9} {r['return_mean']:>22.1f} +- {r['return_std']:<8.1f}"
+                  f" ({r['episodes']} ep)")
     return 0
 
 
@@ -213,6 +290,51 @@ def build_parser() -> argparse.ArgumentParser:
                                    description="Named datasets; each is built into $ORAD_HOME on first use.")
     sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
     sub.set_defaults(func=cmd_data_list)
+    sub = data_commands.add_parser(
+        "build", help="build a D4RL-protocol dataset from the behaviour-policy zoo",
+        description="Build a named dataset (see `orad data list`) as a D4RL-format HDF5 file: stochastic rollouts of "
+        "the committed SAC behaviour policies in gymnasium v5, 1000-step episodes, deterministic from --seed. "
+        "By default into $ORAD_HOME/datasets (where train and eval find it); --out, --transitions or --seed "
+        "build a variant elsewhere.",
+        epilog="examples:\n  orad data build hopper-medium-replay\n  orad data build walker2d-expert --minari\n"
+        "  orad data build hopper-random --transitions 5000 --seed 3 --out /tmp/tiny.hdf5",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub.add_argument("name", metavar="NAME", help="ENV-LEVEL, e.g. hopper-medium-replay")
+    sub.add_argument("--seed", type=int, default=0, help="seed of the rollouts (default: 0)")
+    sub.add_argument("--transitions", type=int, default=None, help="build only this many transitions")
+    sub.add_argument("--out", default=None, help="write here instead of the cache")
+    sub.add_argument("--force", action="store_true", help="rebuild even if the cached file exists")
+    sub.add_argument("--minari", action="store_true", help="also export a Minari dataset under $MINARI_DATASETS_PATH")
+    sub.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    sub.set_defaults(func=cmd_data_build)
+
+    zoo_parser = commands.add_parser("zoo", help="the behaviour-policy zoo: list, train, export",
+                                     description="Behaviour policies (SAC) the datasets are rolled out from.")
+    zoo_commands = zoo_parser.add_subparsers(dest="zoo_command", metavar="SUBCOMMAND", required=True)
+    sub = zoo_commands.add_parser("list", help="the committed policies and their returns")
+    sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    sub.set_defaults(func=cmd_zoo_list)
+    sub = zoo_commands.add_parser(
+        "train", help="train a behaviour policy from scratch with online SAC (hours; resumable)",
+        description="Online SAC on a gymnasium v5 environment with snapshots along the way (the long job behind "
+        "the zoo: about 1.5-2 h per 1M steps on 2 CPU cores). Re-running the same command resumes a killed run.")
+    sub.add_argument("env", metavar="ENV", help="hopper, halfcheetah or walker2d")
+    sub.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (reused to resume)")
+    from orad.data.online_sac import OnlineSACConfig
+
+    _add_dataclass_options(sub, OnlineSACConfig, skip=("env", "sac"))
+    sub.add_argument("--quiet", action="store_true", help="no log lines on stderr")
+    sub.set_defaults(func=cmd_zoo_train)
+    sub = zoo_commands.add_parser(
+        "export", help="turn an online SAC run into zoo entries (expert, medium, random, replay path)",
+        description="Score the run's snapshots, choose expert / medium / random and the medium-replay path, and "
+        "write them with their sha256 into the zoo manifest ($ORAD_ZOO, default: the package's zoo folder).")
+    sub.add_argument("run_dir", metavar="RUN_DIR")
+    sub.add_argument("--episodes", type=int, default=100, help="stochastic episodes per scored policy (default 100)")
+    sub.add_argument("--json", action="store_true", help="print the manifest entry as JSON")
+    sub.add_argument("--quiet", action="store_true", help="no log lines on stderr")
+    sub.set_defaults(func=cmd_zoo_export)
 
     train = commands.add_parser(
         "train", help="train an offline RL policy (resumes an unfinished run)",

@@ -118,3 +118,37 @@ def read(name_or_path: str | os.PathLike, env: str | None = None) -> Dataset:
     except ValueError as err:
         raise DatasetError(f"{data_file}: episodes have inconsistent shapes ({err})") from None
     return from_arrays(arrays, source, env=env or _env_from_metadata(folder), metadata={"format": "minari"})
+
+
+def write(dataset: Dataset, dataset_id: str) -> Path:
+    """Export `dataset` in Minari's on-disk layout under $MINARI_DATASETS_PATH/<dataset_id>.
+
+    Each episode's observations get T + 1 rows (the last is its final next observation), as Minari stores them.
+    """
+    if not looks_like_id(dataset_id):
+        raise DatasetError(f"invalid Minari dataset id {dataset_id!r} (expected namespace/name-vN)")
+    folder = datasets_root() / dataset_id / "data"
+    folder.mkdir(parents=True, exist_ok=True)
+    from orad.envs import get_env
+    from orad.fileio import atomic_path, write_json
+
+    gym_id = get_env(dataset.env).gym_id if dataset.env else None
+    starts, ends = dataset.episode_starts, dataset.episode_ends
+    with atomic_path(folder / "main_data.hdf5") as tmp:
+        with h5py.File(tmp, "w") as f:
+            for i, (start, end) in enumerate(zip(starts, ends)):
+                group = f.create_group(f"episode_{i}")
+                group["observations"] = np.concatenate(
+                    [dataset.observations[start:end + 1], dataset.next_observations[end:end + 1]])
+                group["actions"] = dataset.actions[start:end + 1]
+                group["rewards"] = dataset.rewards[start:end + 1]
+                group["terminations"] = dataset.terminals[start:end + 1]
+                group["truncations"] = dataset.timeouts[start:end + 1]
+                group.attrs["id"] = i
+            f.attrs["total_episodes"] = len(starts)
+            f.attrs["total_steps"] = dataset.size
+    write_json(folder / "metadata.json", {
+        "dataset_id": dataset_id, "total_episodes": int(len(starts)), "total_steps": dataset.size,
+        "env_spec": json.dumps({"id": gym_id}), "author": "orad", "minari_version": "0.5",
+    })
+    return folder.parent

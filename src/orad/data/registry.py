@@ -9,20 +9,22 @@ observation/action sizes when they fit one task only; it is always checked again
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import re
 from collections.abc import Callable
 from pathlib import Path
 
-from orad.data import d4rl, minari, npz, standin
+from orad.data import builder, d4rl, minari, npz, standin
 from orad.data.dataset import Dataset
 from orad.envs import ENVS, EnvSpec, get_env, guess_env_from_text
 from orad.errors import DatasetError
 
-# name -> function(path) that writes the dataset there. Later issues register the D4RL-protocol datasets here.
-BUILDERS: dict[str, Callable[[Path], Path]] = {
-    standin.NAME: lambda path: standin.build(path),
+# name -> function(path, progress) that writes the dataset there.
+BUILDERS: dict[str, Callable[[Path, Callable[[int], None]], Path]] = {
+    standin.NAME: lambda path, progress: standin.build(path),
+    **{name: (lambda path, progress, name=name: builder.build(name, path, progress=progress)) for name in builder.NAMES},
 }
 
 _NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
@@ -36,7 +38,7 @@ def orad_home() -> Path:
 
 
 def dataset_names() -> list[str]:
-    return sorted(BUILDERS)
+    return list(BUILDERS)
 
 
 def cached_path(name: str) -> Path:
@@ -45,15 +47,43 @@ def cached_path(name: str) -> Path:
     return orad_home() / "datasets" / f"{name}.hdf5"
 
 
-def ensure_built(name: str, log: Callable[[str], None] = lambda _: None) -> Path:
+def expected_size(name: str) -> int | None:
+    """Transitions of a named dataset, or None when the zoo cannot build it yet."""
+    if name == standin.NAME:
+        return standin.DEFAULT_TRANSITIONS
+    try:
+        return builder.dataset_size(name)
+    except DatasetError:
+        return None
+
+
+def ensure_built(name: str, log: Callable[[str], None] = lambda _: None, progress: bool = True) -> Path:
+    """The cached file of a named dataset, built first if missing (written atomically: a killed build
+    leaves no file that could be taken for a finished one)."""
+    if name not in BUILDERS:
+        raise DatasetError(f"unknown dataset {name!r}; valid names: {', '.join(dataset_names())}")
     path = cached_path(name)
     if not path.is_file():
         log(f"building dataset {name} into {path} (first use)")
         try:
-            BUILDERS[name](path)
-        except PermissionError as err:
-            raise DatasetError(f"cannot write dataset {name} to {path.parent}: {err.strerror}; set ORAD_HOME") from None
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise DatasetError(f"cannot create the cache folder {path.parent}: {err.strerror}; set ORAD_HOME") from None
+        if not os.access(path.parent, os.W_OK):
+            raise DatasetError(f"the cache folder {path.parent} is not writable; set ORAD_HOME to another folder")
+        with build_progress(name, progress) as bar:
+            BUILDERS[name](path, bar)
     return path
+
+
+@contextlib.contextmanager
+def build_progress(name: str, enabled: bool = True):
+    """A tqdm bar over transitions; yields the callback builders call with the rows they just made."""
+    from tqdm import tqdm
+
+    with tqdm(total=expected_size(name), unit="tr", unit_scale=True, desc=f"build {name}",
+              disable=None if enabled else True, dynamic_ncols=True) as bar:
+        yield bar.update
 
 
 def _read_path(path: Path, env: str | None) -> Dataset:
@@ -87,12 +117,13 @@ def resolve_env(dataset: Dataset, env: str | None = None) -> EnvSpec:
     return spec
 
 
-def load_dataset(name_or_path: str | os.PathLike, env: str | None = None, log=lambda _: None) -> tuple[Dataset, EnvSpec]:
+def load_dataset(name_or_path: str | os.PathLike, env: str | None = None, log=lambda _: None,
+                 progress: bool = True) -> tuple[Dataset, EnvSpec]:
     """Load a dataset by name or path and resolve (and check) its task. See the module docstring."""
     text = str(name_or_path)
     path = Path(text).expanduser()
     if text in BUILDERS:
-        dataset = d4rl.read(ensure_built(text, log), env)
+        dataset = d4rl.read(ensure_built(text, log, progress), env)
         dataset = dataclasses.replace(dataset, source=text)
     elif path.exists():
         dataset = _read_path(path, env)

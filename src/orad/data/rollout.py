@@ -22,6 +22,9 @@ KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", 
         "action_log_probs")
 
 
+ActFn = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]  # (obs (B, o), t) -> (actions, log_probs)
+
+
 def _policy_fn(config: sac.SACConfig):
     @jax.jit
     def policy(params, obs, key):
@@ -31,31 +34,47 @@ def _policy_fn(config: sac.SACConfig):
     return policy
 
 
+def sac_behaviour(config: sac.SACConfig, params, seed: int) -> ActFn:
+    """Stochastic actions of a SAC actor; the noise of step t is `fold_in(key(seed), t)`."""
+    policy, base_key = _policy_fn(config), jax.random.key(seed)
+
+    def act(obs: np.ndarray, t: int):
+        actions, log_probs = policy(params, jnp.asarray(obs), jax.random.fold_in(base_key, t))
+        return np.asarray(actions), np.asarray(log_probs)
+
+    return act
+
+
+def uniform_behaviour(act_dim: int, seed: int) -> ActFn:
+    """Uniform random actions in [-1, 1] (SAC's warm-up steps); log-density -|A| log 2."""
+    def act(obs: np.ndarray, t: int):
+        rng = np.random.default_rng([seed, t])
+        return rng.uniform(-1, 1, (len(obs), act_dim)).astype(np.float32), np.full(len(obs), -act_dim * np.log(2.0))
+
+    return act
+
+
 def _reset_seed(seed: int, slot: int, episode: int) -> int:
     return (seed * 1_000 + slot) * 100_000 + episode
 
 
 def collect(
-    config: sac.SACConfig,
-    params,
+    act: ActFn,
     spec: EnvSpec,
     transitions: int,
     seed: int,
     n_envs: int = 32,
     on_progress: Callable[[int], None] = lambda _: None,
 ) -> dict[str, np.ndarray]:
-    """`transitions` rows of D4RL-format data from the stochastic policy `params`."""
+    """`transitions` rows of D4RL-format data (plus qpos, qvel, action_log_probs) from the behaviour `act`."""
     n_envs = max(1, min(n_envs, transitions))
     per_slot = -(-transitions // n_envs)
     envs = [make_env(spec) for _ in range(n_envs)]
     episode_index = np.zeros(n_envs, np.int64)
     obs = np.stack([env.reset(seed=_reset_seed(seed, j, 0))[0] for j, env in enumerate(envs)]).astype(np.float32)
     streams = {k: [] for k in KEYS}
-    policy = _policy_fn(config)
-    base_key = jax.random.key(seed)
     for t in range(per_slot):
-        actions, log_probs = policy(params, jnp.asarray(obs), jax.random.fold_in(base_key, t))
-        actions, log_probs = np.asarray(actions), np.asarray(log_probs)
+        actions, log_probs = act(obs, t)
         row = {k: np.zeros((n_envs, *shape), dtype) for k, shape, dtype in (
             ("next_observations", (spec.obs_dim,), np.float32), ("rewards", (), np.float32),
             ("terminals", (), bool), ("timeouts", (), bool), ("qpos", (envs[0].unwrapped.data.qpos.size,), np.float32),
@@ -94,11 +113,10 @@ def rollout_returns(config: sac.SACConfig, params, spec: EnvSpec, episodes: int,
     obs = np.stack([env.reset(seed=_reset_seed(seed, j, 0))[0] for j, env in enumerate(envs)]).astype(np.float32)
     returns = np.zeros(episodes)
     alive = np.ones(episodes, bool)
-    policy = _policy_fn(config)
-    base_key = jax.random.key(seed)
+    act = sac_behaviour(config, params, seed)
     t = 0
     while alive.any():
-        actions = np.asarray(policy(params, jnp.asarray(obs), jax.random.fold_in(base_key, t))[0])
+        actions = act(obs, t)[0]
         for j in np.flatnonzero(alive):
             next_obs, reward, terminated, truncated, _ = envs[j].step(actions[j])
             obs[j] = next_obs

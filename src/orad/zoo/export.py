@@ -1,0 +1,123 @@
+"""Turn a finished (or stopped) online SAC run into zoo entries: `orad zoo export RUN_DIR`.
+
+Choices, made here once and recorded in the manifest:
+- expert: the last snapshot of the run (D4RL: "fully trained SAC").
+- medium: D4RL stops at about one third of the expert's return. Among the snapshots whose (5-episode) return
+  is within 25% of expert/3, the one whose step is closest to D4RL's medium-replay size (hopper 402k,
+  halfcheetah 202k, walker2d 302k) is taken, so that medium-replay has a D4RL-like size; if none is in the
+  band, the snapshot with the closest return.
+- random: the SAC actor at initialisation (step 0), recomputed from the run's seed.
+- medium-replay path: uniform random actions for the warm-up steps, then for each segment [s, s + every) of
+  training before the medium snapshot the snapshot taken at s (the initial actor for the first segment).
+Every kept policy is scored on 100 stochastic episodes; the random and expert scores are the v5 references.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from orad import checkpoint, fileio, zoo
+from orad.algos import sac
+from orad.data.online_sac import snapshot_params
+from orad.data.rollout import rollout_returns
+from orad.envs import get_env
+from orad.errors import DatasetError
+
+D4RL_REPLAY_SIZES = {"hopper": 402_000, "halfcheetah": 202_000, "walker2d": 302_000}
+EVAL_SEED = 20_000
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            continue
+    return rows
+
+
+def choose_medium(snapshots: list[dict], expert_return: float, env: str) -> dict:
+    target = expert_return / 3.0
+    band = [s for s in snapshots if abs(s["return_mean"] - target) <= 0.25 * abs(target)]
+    if band:
+        return min(band, key=lambda s: abs(s["step"] - D4RL_REPLAY_SIZES[env]))
+    return min(snapshots, key=lambda s: abs(s["return_mean"] - target))
+
+
+def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
+    run_dir = Path(run_dir)
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+        snapshots = _read_jsonl(run_dir / "snapshots.jsonl")
+    except (OSError, ValueError) as err:
+        raise DatasetError(f"{run_dir}: not an online SAC run directory ({err})") from None
+    if len(snapshots) < 2:
+        raise DatasetError(f"{run_dir}: needs at least 2 snapshots to export (has {len(snapshots)})")
+    env = get_env(config["env"]).name
+    spec = get_env(env)
+    sac_config = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["sac"].items()})
+    template = jax.tree.map(lambda p: np.asarray(p, np.float16),
+                            sac.init(sac_config, jax.random.key(config["seed"]), spec.obs_dim, spec.act_dim).actor)
+
+    def load(step: int):
+        return checkpoint.load(run_dir / "snapshots" / f"step_{step:08d}.msgpack", template)[0]
+
+    def score(params) -> dict:
+        returns = rollout_returns(sac_config, params, spec, episodes, EVAL_SEED)
+        return {"return_mean": float(returns.mean()), "return_std": float(returns.std()), "episodes": episodes}
+
+    out = zoo.zoo_dir()
+    shutil.rmtree(out / env / "path", ignore_errors=True)  # a re-export replaces the whole path
+    (out / env / "path").mkdir(parents=True)
+
+    def store(params, rel: str, meta: dict) -> dict:
+        checkpoint.save(out / rel, params, meta)
+        return {"file": rel, "sha256": zoo.sha256_of(out / rel), **meta}
+
+    last = snapshots[-1]
+    expert_params = load(last["step"])
+    log(f"{env}: scoring the expert (step {last['step']}) on {episodes} episodes")
+    expert_score = score(expert_params)
+    medium = choose_medium(snapshots[:-1], expert_score["return_mean"], env)
+    random_params = snapshot_params(sac.init(sac_config, jax.random.key(config["seed"]), spec.obs_dim,
+                                             spec.act_dim).actor)
+    log(f"{env}: medium = step {medium['step']}; scoring medium and random")
+    policies = {
+        "expert": store(expert_params, f"{env}/expert.msgpack", {"step": last["step"], **expert_score}),
+        "medium": store(load(medium["step"]), f"{env}/medium.msgpack", {"step": medium["step"],
+                                                                        **score(load(medium["step"]))}),
+        "random": store(random_params, f"{env}/random.msgpack", {"step": 0, **score(random_params)}),
+    }
+    every = snapshots[1]["step"] - snapshots[0]["step"]
+    warmup = int(config["warmup_steps"])
+    segments, start = [], 0
+    while start < medium["step"]:
+        params = random_params if start == 0 else load(start)
+        seg_start = max(start, warmup)
+        steps = min(start + every, medium["step"]) - seg_start
+        segments.append(store(params, f"{env}/path/step_{start:08d}.msgpack", {"start": seg_start, "steps": steps}))
+        start += every
+    entry = {
+        "gym_id": spec.gym_id,
+        "seed": config["seed"],
+        "training_steps": last["step"],
+        "sac_config": config["sac"],
+        "online_config": {k: v for k, v in config.items() if k != "sac"},
+        "policies": policies,
+        "reference_returns": {"random": policies["random"]["return_mean"], "expert": policies["expert"]["return_mean"]},
+        "replay_path": {"warmup_steps": warmup, "size": int(medium["step"]), "segments": segments},
+        "medium_rule": "snapshot within 25% of expert/3, step closest to D4RL's medium-replay size",
+    }
+    manifest = zoo.load_manifest()
+    manifest.setdefault("envs", {})[env] = entry
+    fileio.write_json(zoo.manifest_path(), manifest)
+    log(f"{env}: zoo updated in {out} (expert {expert_score['return_mean']:.0f}, medium "
+        f"{policies['medium']['return_mean']:.0f}, random {policies['random']['return_mean']:.0f}; "
+        f"medium-replay {medium['step']} transitions from {len(segments)} segments)")
+    return entry

@@ -1,0 +1,192 @@
+"""The D4RL-protocol builder on a real (tiny) SAC run: zoo export, builds, determinism, tampering, kills."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from orad import cli, zoo
+from orad.data import builder, d4rl, minari
+from orad.errors import DatasetError
+from orad.nets import tanh_gaussian_sample
+
+pytestmark = pytest.mark.slow
+
+
+def test_tanh_gaussian_log_prob_matches_the_change_of_variables():
+    mean, log_std = jnp.array([[0.3, -1.0]]), jnp.array([[-0.5, 0.2]])
+    action, log_prob = tanh_gaussian_sample(mean, log_std, jax.random.key(0))
+    u = np.arctanh(np.asarray(action, np.float64))
+    std = np.exp(np.asarray(log_std, np.float64))
+    gauss = -0.5 * ((u - np.asarray(mean)) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
+    expected = (gauss - np.log(1 - np.tanh(u) ** 2)).sum()
+    np.testing.assert_allclose(float(log_prob[0]), expected, rtol=1e-4)
+
+
+@pytest.fixture(scope="session")
+def sac_run(tmp_path_factory) -> Path:
+    """A real online SAC run on Hopper-v5: 3000 steps, a snapshot every 1000."""
+    out = tmp_path_factory.mktemp("sac") / "hopper"
+    result = run_cli("zoo", "train", "hopper", "--out", str(out), "--total-steps", "3000", "--snapshot-every", "1000",
+                     "--checkpoint-every", "1000", "--snapshot-episodes", "2")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def test_zoo(sac_run, tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("zoo")
+    result = run_cli("zoo", "export", str(sac_run), "--episodes", "3", env={"ORAD_ZOO": str(folder)})
+    assert result.returncode == 0, result.stderr
+    return folder
+
+
+@pytest.fixture
+def use_zoo(test_zoo, monkeypatch):
+    monkeypatch.setenv("ORAD_ZOO", str(test_zoo))
+    return test_zoo
+
+
+def test_export_writes_verified_policies_and_a_replay_path(use_zoo):
+    manifest = json.loads((use_zoo / "manifest.json").read_text())["envs"]["hopper"]
+    assert set(manifest["policies"]) == {"random", "medium", "expert"}
+    assert manifest["policies"]["expert"]["step"] == 3000 and manifest["policies"]["random"]["step"] == 0
+    for entry in [*manifest["policies"].values(), *manifest["replay_path"]["segments"]]:
+        assert zoo.sha256_of(use_zoo / entry["file"]) == entry["sha256"]
+    path = manifest["replay_path"]
+    assert path["warmup_steps"] + sum(s["steps"] for s in path["segments"]) == path["size"]
+    assert path["size"] == manifest["policies"]["medium"]["step"]
+    assert manifest["reference_returns"]["expert"] == manifest["policies"]["expert"]["return_mean"]
+
+
+def _hopper_unhealthy(obs: np.ndarray) -> np.ndarray:
+    """Hopper-v5's termination rule, written out: z <= 0.7, |angle| >= 0.2 or any |state| >= 100."""
+    z, angle, state = obs[:, 0], obs[:, 1], obs[:, 1:]
+    return (z <= 0.7) | (np.abs(angle) >= 0.2) | (np.abs(state) >= 100).any(axis=1)
+
+
+@pytest.mark.parametrize("name", ["hopper-expert", "hopper-medium-replay"])
+def test_a_small_build_is_a_valid_d4rl_file_with_protocol_semantics(name, use_zoo, tmp_path):
+    path = builder.build(name, tmp_path / "data.hdf5", transitions=3000, seed=0)
+    with h5py.File(path) as f:
+        for key in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
+                    "infos/qpos", "infos/qvel", "infos/action_log_probs"):
+            assert key in f, key
+        assert f["metadata"].attrs["env_id"] == "hopper"
+        qpos = f["infos/qpos"][()]
+        log_probs = f["infos/action_log_probs"][()]
+    dataset = d4rl.read(path)
+    size = min(3000, builder.dataset_size(name))
+    assert dataset.size == size and np.isfinite(log_probs).all()
+    np.testing.assert_allclose(dataset.observations[:, :5], qpos[:, 1:], atol=1e-5)  # obs = qpos[1:], qvel
+    assert not (dataset.terminals & dataset.timeouts).any()
+    assert dataset.episode_lengths.max() <= 1000
+    # Terminal exactly where the environment's own rule ends the episode; never at a time-limit cut.
+    np.testing.assert_array_equal(dataset.terminals, _hopper_unhealthy(dataset.next_observations))
+    inside = np.setdiff1d(np.arange(dataset.size - 1), dataset.episode_ends)
+    np.testing.assert_allclose(dataset.next_observations[inside], dataset.observations[inside + 1])
+
+
+def test_same_seed_same_bytes_other_seed_other_data(use_zoo, tmp_path):
+    a = builder.build("hopper-medium", tmp_path / "a.hdf5", transitions=2000, seed=5)
+    b = builder.build("hopper-medium", tmp_path / "b.hdf5", transitions=2000, seed=5)
+    c = builder.build("hopper-medium", tmp_path / "c.hdf5", transitions=2000, seed=6)
+    assert zoo.sha256_of(a) == zoo.sha256_of(b)
+    assert not np.array_equal(d4rl.read(a).actions, d4rl.read(c).actions)
+
+
+def test_a_tampered_zoo_file_is_refused(test_zoo, tmp_path, monkeypatch, capsys):
+    tampered = tmp_path / "zoo"
+    shutil.copytree(test_zoo, tampered)
+    target = tampered / "hopper" / "expert.msgpack"
+    data = bytearray(target.read_bytes())
+    data[-5] ^= 0xFF
+    target.write_bytes(bytes(data))
+    monkeypatch.setenv("ORAD_ZOO", str(tampered))
+    assert cli.main(["data", "build", "hopper-expert", "--transitions", "100", "--out", str(tmp_path / "x.hdf5")]) == 2
+    err = capsys.readouterr().err
+    assert f"zoo file {target} does not match the manifest" in err and "refusing to build" in err
+    assert not (tmp_path / "x.hdf5").exists()
+    with pytest.raises(DatasetError, match="does not match the manifest"):
+        zoo.policy("hopper", "expert")
+
+
+def test_names_list_and_bad_names(use_zoo, capsys):
+    assert cli.main(["data", "list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    names = [r["name"] for r in rows]
+    assert len(names) == 16 and set(builder.NAMES) <= set(names)
+    sizes = {r["name"]: r["transitions"] for r in rows}
+    assert sizes["hopper-medium-expert"] == 2_000_000 and sizes["walker2d-expert"] is None  # no walker zoo here
+    assert cli.main(["data", "build", "hopper-mediocre"]) == 2
+    assert "valid names: hopper-standin, hopper-random" in capsys.readouterr().err
+    assert cli.main(["data", "build", "walker2d-expert", "--transitions", "10"]) == 2
+    assert "no behaviour policies for walker2d" in capsys.readouterr().err
+
+
+def test_unusable_cache_is_a_clear_error(use_zoo, tmp_path, monkeypatch, capsys):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the cache folder should be")  # fails for root too, unlike chmod
+    monkeypatch.setenv("ORAD_HOME", str(blocker))
+    assert cli.main(["data", "build", "hopper-random"]) == 2
+    err = capsys.readouterr().err
+    assert f"cannot create the cache folder {blocker / 'datasets'}" in err and "set ORAD_HOME" in err
+
+
+def test_minari_export_reads_back_identically(use_zoo, tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    path = builder.build("hopper-random", tmp_path / "r.hdf5", transitions=1500, seed=0)
+    original = d4rl.read(path)
+    folder = minari.write(original, "orad/hopper/random-v0")
+    copy = minari.read("orad/hopper/random-v0")
+    assert folder == tmp_path / "minari" / "orad" / "hopper" / "random-v0"
+    for key in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts"):
+        np.testing.assert_array_equal(getattr(copy, key), getattr(original, key), err_msg=key)
+
+
+def test_a_killed_build_leaves_no_file_that_passes_for_a_dataset(use_zoo, tmp_path):
+    out = tmp_path / "big.hdf5"
+    cmd = [sys.executable, "-m", "orad.cli", "data", "build", "hopper-random", "--transitions", "400000",
+           "--out", str(out), "--no-progress"]
+    process = subprocess.Popen(cmd, env={**os.environ, "ORAD_ZOO": str(use_zoo)}, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    time.sleep(6)
+    assert process.poll() is None, "the build finished before it could be killed"
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not out.exists()
+    assert cli.main(["data", "validate", str(out)]) == 2
+
+
+def test_online_sac_resumes_after_sigkill(tmp_path):
+    out = tmp_path / "sac"
+    cmd = [sys.executable, "-m", "orad.cli", "zoo", "train", "hopper", "--out", str(out), "--total-steps", "4000",
+           "--snapshot-every", "1000", "--checkpoint-every", "1000", "--snapshot-episodes", "1"]
+    process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while not (out / "sac_state.msgpack").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert not (out / "done").exists()
+    resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert "resuming online SAC on Hopper-v5 from step" in resumed.stderr
+    steps = [json.loads(line)["step"] for line in (out / "snapshots.jsonl").read_text().splitlines()]
+    assert steps == [1000, 2000, 3000, 4000]  # each snapshot exactly once
+    logged = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert logged == sorted(set(logged)) and logged[-1] == 4000
