@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test test-fast bench lock clean
+.PHONY: install demo test test-fast bench peer-venv lock clean
 
 install: $(STAMP)
 
@@ -25,8 +25,16 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
 
-bench: $(STAMP)
-	$(BIN)/python benchmarks/run.py
+bench: $(STAMP) peer-venv
+	$(BIN)/python benchmarks/td3bc_speed.py
+	$(BIN)/python benchmarks/data_speed.py
+
+# d3rlpy, the PyTorch peer of the benchmarks, in a virtual environment of its own (it pins gymnasium 1.0).
+peer-venv: .venv-d3rlpy/.installed
+.venv-d3rlpy/.installed:
+	test -x .venv-d3rlpy/bin/python || $(PYTHON) -m venv .venv-d3rlpy
+	.venv-d3rlpy/bin/python -m pip install --quiet torch==2.13.0 d3rlpy==2.8.1
+	touch $@
 
 # Refresh the pins after changing dependencies in pyproject.toml.
 lock:

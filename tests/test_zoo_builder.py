@@ -190,3 +190,34 @@ def test_online_sac_resumes_after_sigkill(tmp_path):
     assert steps == [1000, 2000, 3000, 4000]  # each snapshot exactly once
     logged = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert logged == sorted(set(logged)) and logged[-1] == 4000
+
+
+def test_scores_against_the_v5_references_of_the_zoo(use_zoo, trained_run, capsys):
+    from orad.envs import ENVS
+    from orad.scores import normalized_score
+
+    refs = json.loads((use_zoo / "manifest.json").read_text())["envs"]["hopper"]["reference_returns"]
+    np.testing.assert_allclose(normalized_score(ENVS["hopper"], [refs["random"], refs["expert"]], "v5"), [0, 100])
+    assert cli.main(["eval", str(trained_run), "--episodes", "2", "--ref", "v5", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["reference"] == "v5"
+    expected = normalized_score(ENVS["hopper"], np.asarray(report["returns"]), "v5")
+    np.testing.assert_allclose(report["normalized"], expected)
+
+
+def test_a_committable_bundle_warm_starts_a_long_run(sac_run, tmp_path):
+    from orad.data.online_sac import OnlineSACConfig, export_bundle, train_online_sac
+
+    bundle = export_bundle(sac_run, tmp_path / "bundle", snapshot_stride=2000)
+    size = sum(f.stat().st_size for f in bundle.rglob("*") if f.is_file())
+    assert size < 2_500_000  # networks + logs + one snapshot, no replay buffer
+    assert sorted(p.name for p in (bundle / "snapshots").iterdir()) == ["step_00002000.msgpack"]
+    out = tmp_path / "continued"
+    config = OnlineSACConfig(env="hopper", total_steps=4000, snapshot_every=1000, checkpoint_every=1000,
+                             snapshot_episodes=1, refill_steps=500)
+    messages = []
+    train_online_sac(config, out, log=messages.append, warm_start=bundle)
+    assert "warm start of online SAC on Hopper-v5 at step 3000" in messages[0]
+    steps = [json.loads(line)["step"] for line in (out / "snapshots.jsonl").read_text().splitlines()]
+    assert steps == [2000, 4000]  # the bundle's path snapshot, then the new one
+    assert (out / "snapshots" / "step_00002000.msgpack").is_file() and (out / "done").is_file()

@@ -78,10 +78,15 @@ def _log(args):
 
 def cmd_data_info(args) -> int:
     from orad.data.registry import load_dataset
+    from orad.scores import normalized_score
 
     dataset, spec = load_dataset(args.path, args.env, log=_log(args))
     info = {**dataset.summary(), "env": spec.name, "gym_id": spec.gym_id,
-            "return_normalized_mean": float(spec.normalized_score(dataset.episode_returns).mean())}
+            "return_normalized_d4rl": float(normalized_score(spec, dataset.episode_returns).mean())}
+    try:
+        info["return_normalized_v5"] = float(normalized_score(spec, dataset.episode_returns, "v5").mean())
+    except OradError:
+        pass  # no v5 references for this environment in the zoo yet
     if args.json:
         _print_json(info)
     else:
@@ -174,8 +179,15 @@ def cmd_zoo_train(args) -> int:
     from orad.data.online_sac import OnlineSACConfig, train_online_sac
 
     config = _config_from_args(OnlineSACConfig, args, env=args.env)
-    out = train_online_sac(config, args.out, log=_log(args))
+    out = train_online_sac(config, args.out, log=_log(args), warm_start=args.warm_start)
     print(f"online SAC run in {out}; export it into the zoo with `orad zoo export {out}`")
+    return 0
+
+
+def cmd_zoo_bundle(args) -> int:
+    from orad.data.online_sac import export_bundle
+
+    print(f"bundle written to {export_bundle(args.run_dir, args.out)}")
     return 0
 
 
@@ -241,7 +253,7 @@ def cmd_eval(args) -> int:
     from orad.policy import load_policy
 
     policy = load_policy(args.run_dir)
-    result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed)
+    result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed, reference=args.ref)
     summary = {**result.summary(), "run_dir": args.run_dir, "env_seed": args.env_seed}
     fileio.write_json(Path(args.run_dir).expanduser() / f"eval_{args.episodes}ep_seed{args.env_seed}.json", summary)
     if args.json:
@@ -252,7 +264,7 @@ def cmd_eval(args) -> int:
         for row in summary["per_seed"]:
             print(f"{row['seed']:>6} {row['return_mean']:>10.1f} {row['normalized_mean']:>11.1f} {row['length_mean']:>8.0f}")
         print(f"{'all':>6} {summary['return_mean']:>10.1f} {summary['normalized_mean']:>11.1f}"
-              f"   (D4RL-normalized: 0 random, 100 expert)")
+              f"   (normalized against {args.ref} references: 0 random, 100 expert)")
     return 0
 
 
@@ -324,8 +336,18 @@ def build_parser() -> argparse.ArgumentParser:
     from orad.data.online_sac import OnlineSACConfig
 
     _add_dataclass_options(sub, OnlineSACConfig, skip=("env", "sac"))
+    sub.add_argument("--warm-start", default=None, metavar="BUNDLE",
+                     help="continue a run from a bundle of `orad zoo bundle` (networks only; the buffer is refilled)")
     sub.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     sub.set_defaults(func=cmd_zoo_train)
+    sub = zoo_commands.add_parser(
+        "bundle", help="save a small warm-start bundle of an online SAC run (to commit and continue later)",
+        description="Write the networks and counters of a run's last checkpoint, its logs and its snapshots every "
+        "20k steps into a small folder (no replay buffer, no optimizer moments) that a later session continues "
+        "with `orad zoo train ENV --warm-start BUNDLE`.")
+    sub.add_argument("run_dir", metavar="RUN_DIR")
+    sub.add_argument("--out", required=True, metavar="BUNDLE")
+    sub.set_defaults(func=cmd_zoo_bundle)
     sub = zoo_commands.add_parser(
         "export", help="turn an online SAC run into zoo entries (expert, medium, random, replay path)",
         description="Score the run's snapshots, choose expert / medium / random and the medium-replay path, and "
@@ -363,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     evaluation.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
     evaluation.add_argument("--episodes", type=int, default=10, help="episodes per seed (default: 10)")
     evaluation.add_argument("--env-seed", type=int, default=12345, help="seed of the first episode (default: 12345)")
+    evaluation.add_argument("--ref", choices=("d4rl", "v5"), default="d4rl",
+                            help="score reference: D4RL's constants (default, comparable with the paper) or the "
+                            "zoo's own gymnasium v5 random/expert returns")
     evaluation.add_argument("--json", action="store_true", help="print machine-readable JSON")
     evaluation.set_defaults(func=cmd_eval)
     return parser

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from orad.errors import ConfigError
 
 
@@ -25,9 +23,10 @@ class EnvSpec:
     d4rl_expert_score: float
 
     def normalized_score(self, returns) -> np.ndarray:
-        """D4RL-normalized score (0 = random policy, 100 = D4RL expert) of raw returns."""
-        returns = np.asarray(returns, dtype=np.float64)
-        return 100.0 * (returns - self.d4rl_random_score) / (self.d4rl_expert_score - self.d4rl_random_score)
+        """D4RL-normalized score (0 = random policy, 100 = D4RL expert) of raw returns; see orad.scores."""
+        from orad.scores import normalized_score
+
+        return normalized_score(self, returns, "d4rl")
 
 
 ENVS: dict[str, EnvSpec] = {

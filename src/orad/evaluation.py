@@ -14,6 +14,7 @@ import numpy as np
 from orad.envs import make_env
 from orad.errors import ConfigError
 from orad.policy import Policy
+from orad.scores import normalized_score, reference_returns
 
 DEFAULT_ENV_SEED = 12345
 
@@ -24,7 +25,8 @@ class EvalResult:
     seeds: tuple[int, ...]
     returns: np.ndarray  # (S, E) raw episode returns
     lengths: np.ndarray  # (S, E) episode lengths
-    normalized: np.ndarray  # (S, E) D4RL-normalized scores
+    normalized: np.ndarray  # (S, E) normalized scores against `reference`
+    reference: str = "d4rl"
 
     def summary(self) -> dict:
         return {
@@ -35,6 +37,7 @@ class EvalResult:
             "return_std": float(self.returns.std()),
             "normalized_mean": float(self.normalized.mean()),
             "normalized_std": float(self.normalized.std()),
+            "reference": self.reference,
             "per_seed": [
                 {"seed": s, "return_mean": float(r.mean()), "normalized_mean": float(n.mean()),
                  "length_mean": float(l.mean())}
@@ -46,13 +49,16 @@ class EvalResult:
         }
 
 
-def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEED, max_steps: int | None = None) -> EvalResult:
-    """Run `episodes` episodes per seed of `policy`; returns raw and D4RL-normalized scores."""
+def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEED, max_steps: int | None = None,
+             reference: str = "d4rl") -> EvalResult:
+    """Run `episodes` episodes per seed of `policy`; raw returns and scores normalized against `reference`
+    ("d4rl": D4RL's constants, comparable with the paper; "v5": the zoo's own v5 random/expert returns)."""
     if not isinstance(episodes, int) or episodes <= 0:
         raise ConfigError(f"--episodes must be a positive integer (got {episodes!r})")
     if not isinstance(env_seed, int) or env_seed < 0:
         raise ConfigError(f"--env-seed must be a non-negative integer (got {env_seed!r})")
     spec = policy.env
+    reference_returns(spec, reference)  # fail early on an unknown reference or a missing zoo entry
     n_seeds = len(policy.seeds)
     horizon = max_steps or spec.max_episode_steps
     envs = [[make_env(spec) for _ in range(episodes)] for _ in range(n_seeds)]
@@ -77,4 +83,4 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     for row in envs:
         for env in row:
             env.close()
-    return EvalResult(spec.name, policy.seeds, returns, lengths, spec.normalized_score(returns))
+    return EvalResult(spec.name, policy.seeds, returns, lengths, normalized_score(spec, returns, reference), reference)

@@ -43,6 +43,8 @@ class OnlineSACConfig:
     snapshot_every: int = option(10_000, "steps between actor snapshots (the zoo's path)")
     snapshot_episodes: int = option(5, "stochastic episodes scoring each snapshot")
     checkpoint_every: int = option(50_000, "steps between full checkpoints (buffer included)")
+    refill_steps: int = option(10_000, "after a warm start (no buffer), steps of the current policy that refill the "
+                               "buffer before updates resume (not counted as training steps)")
     sac: sac.SACConfig = option(sac.SACConfig(), "SAC hyperparameters")
 
     def validate(self) -> EnvSpec:
@@ -118,7 +120,53 @@ def stochastic_return(config: sac.SACConfig, params, spec: EnvSpec, episodes: in
     return float(np.mean(returns)), float(np.std(returns))
 
 
-def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print) -> Path:
+BUNDLE_NETWORKS = "networks.msgpack"
+
+
+def _networks(state: sac.SACState) -> dict:
+    return {"actor": state.actor, "critic": state.critic, "critic_target": state.critic_target,
+            "log_alpha": state.log_alpha}
+
+
+def export_bundle(run_dir: str | Path, dest: str | Path, snapshot_stride: int = 20_000) -> Path:
+    """A small, committable warm-start bundle of a run: the networks and counters of its last checkpoint
+    (no optimizer moments, no replay buffer: ~1.4 MB instead of ~100 MB), its logs, and the snapshots at
+    multiples of `snapshot_stride` (the medium-replay path). Sessions that cannot keep local files continue
+    a long SAC run from it with `warm_start`."""
+    run_dir, dest = Path(run_dir), Path(dest)
+    config = json.loads((run_dir / "config.json").read_text())
+    spec = get_env(config["env"])
+    sac_config = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["sac"].items()})
+    template = sac.init(sac_config, jax.random.key(0), spec.obs_dim, spec.act_dim)
+    state, meta = checkpoint.load(run_dir / "sac_state.msgpack", template)
+    step = int(meta["step"])
+    (dest / "snapshots").mkdir(parents=True, exist_ok=True)
+    checkpoint.save(dest / BUNDLE_NETWORKS, _networks(state), meta)
+    fileio.write_json(dest / "config.json", config)
+    for name in ("metrics.jsonl", "snapshots.jsonl"):
+        rows = [json.loads(line) for line in (run_dir / name).read_text().splitlines() if line.strip()]
+        rows = [r for r in rows if r["step"] <= step and (name == "metrics.jsonl" or r["step"] % snapshot_stride == 0)]
+        fileio.write_bytes(dest / name, "".join(json.dumps(r) + "\n" for r in rows).encode())
+    kept = {f"step_{r['step']:08d}.msgpack" for r in map(json.loads, (dest / "snapshots.jsonl").read_text().splitlines())}
+    for old in (dest / "snapshots").glob("step_*.msgpack"):
+        if old.name not in kept:
+            old.unlink()
+    for name in kept:
+        fileio.write_bytes(dest / "snapshots" / name, (run_dir / "snapshots" / name).read_bytes())
+    return dest
+
+
+def _warm_start(out: Path, bundle: Path, state: sac.SACState) -> tuple[sac.SACState, dict]:
+    networks, meta = checkpoint.load(bundle / BUNDLE_NETWORKS, _networks(state))
+    for name in ("metrics.jsonl", "snapshots.jsonl"):
+        fileio.write_bytes(out / name, (bundle / name).read_bytes())
+    for snap in (bundle / "snapshots").glob("step_*.msgpack"):
+        fileio.write_bytes(out / "snapshots" / snap.name, snap.read_bytes())
+    return state.replace(**networks), meta
+
+
+def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print, warm_start: str | Path | None = None) -> Path:
+    """Train (or resume from `out`'s checkpoint, or warm-start from a bundle of `export_bundle`)."""
     spec = config.validate()
     jaxsetup.configure()
     out = Path(out)
@@ -137,6 +185,20 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print) -> Pat
         for log_file in ("metrics.jsonl", "snapshots.jsonl"):
             fileio.truncate_jsonl(out / log_file, step)
         log(f"resuming online SAC on {spec.gym_id} from step {step}/{config.total_steps}")
+    elif warm_start is not None:
+        bundle = Path(warm_start)
+        if not (bundle / BUNDLE_NETWORKS).is_file():
+            raise ConfigError(f"--warm-start {bundle}: not a bundle (no {BUNDLE_NETWORKS})")
+        state, meta = _warm_start(out, bundle, state)
+        step, episodes, elapsed = int(meta["step"]), int(meta["episodes"]), float(meta["elapsed_s"])
+        rng.bit_generator.state = json.loads(meta["numpy_rng"])
+        fileio.write_json(out / "config.json", _jsonable(config))
+        refill = config.refill_steps
+        log(f"warm start of online SAC on {spec.gym_id} at step {step} from {bundle}: fresh Adam moments, "
+            f"refilling the replay buffer with {refill} steps of the current policy")
+        _refill(buffer, env, state, config, spec, rng, refill, seed=config.seed * 7 + step)
+        with open(out / "metrics.jsonl", "a") as f:
+            f.write(json.dumps({"step": step, "warm_start": str(bundle), "refill_steps": refill}) + "\n")
     else:
         fileio.write_json(out / "config.json", _jsonable(config))
     updates = _update_loop(config.sac)
@@ -186,6 +248,19 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print) -> Pat
                                                 "numpy_rng": json.dumps(rng.bit_generator.state)})
     (out / "done").write_text(f"{step}\n")
     return out
+
+
+def _refill(buffer: ReplayBuffer, env, state, config: OnlineSACConfig, spec: EnvSpec, rng, steps: int, seed: int):
+    gaussian = jax.jit(lambda p, o: sac.gaussian_params(config.sac, p, o))
+    obs, _ = env.reset(seed=seed)
+    for i in range(steps):
+        mean, log_std = (np.asarray(x) for x in gaussian(state.actor, jnp.asarray(obs, jnp.float32)))
+        action = np.tanh(mean + np.exp(log_std) * rng.standard_normal(spec.act_dim)).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, float(terminated))
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset(seed=seed + i + 1)
 
 
 def _jsonable(obj):

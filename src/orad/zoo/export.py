@@ -7,8 +7,8 @@ Choices, made here once and recorded in the manifest:
   halfcheetah 202k, walker2d 302k) is taken, so that medium-replay has a D4RL-like size; if none is in the
   band, the snapshot with the closest return.
 - random: the SAC actor at initialisation (step 0), recomputed from the run's seed.
-- medium-replay path: uniform random actions for the warm-up steps, then for each segment [s, s + every) of
-  training before the medium snapshot the snapshot taken at s (the initial actor for the first segment).
+- medium-replay path: uniform random actions for the warm-up steps, then for each segment [s_k, s_k+1) between
+  consecutive snapshots before the medium one, the snapshot taken at s_k (the initial actor for s_0 = 0).
 Every kept policy is scored on 100 stochastic episodes; the random and expert scores are the v5 references.
 """
 
@@ -94,15 +94,16 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
                                                                         **score(load(medium["step"]))}),
         "random": store(random_params, f"{env}/random.msgpack", {"step": 0, **score(random_params)}),
     }
-    every = snapshots[1]["step"] - snapshots[0]["step"]
     warmup = int(config["warmup_steps"])
-    segments, start = [], 0
-    while start < medium["step"]:
+    # Segment k: the policy at step s_k (the initial actor for s_0 = 0) collected steps [s_k, s_{k+1}).
+    starts = [0] + [s["step"] for s in snapshots if s["step"] < medium["step"]]
+    ends = starts[1:] + [medium["step"]]
+    segments = []
+    for start, end in zip(starts, ends):
         params = random_params if start == 0 else load(start)
         seg_start = max(start, warmup)
-        steps = min(start + every, medium["step"]) - seg_start
-        segments.append(store(params, f"{env}/path/step_{start:08d}.msgpack", {"start": seg_start, "steps": steps}))
-        start += every
+        segments.append(store(params, f"{env}/path/step_{start:08d}.msgpack", {"start": seg_start,
+                                                                               "steps": end - seg_start}))
     entry = {
         "gym_id": spec.gym_id,
         "seed": config["seed"],
