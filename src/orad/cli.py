@@ -268,6 +268,71 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def _parse_floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def cmd_attack(args) -> int:
+    from orad import fileio
+    from orad.attacks import AttackConfig, parse_attacks
+    from orad.envs import get_env
+    from orad.evaluation import evaluate
+    from orad.policy import load_policy
+    from orad.robust_critic import RobustCriticConfig, robust_critic_params, robust_q
+
+    names = parse_attacks(args.attacks)
+    for eps in args.eps:
+        AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size).validate()
+    rc_config = _config_from_args(RobustCriticConfig, argparse.Namespace(**{
+        k[3:]: v for k, v in vars(args).items() if k.startswith("rc_")}))
+    policy = load_policy(args.run_dir)
+    if args.env and get_env(args.env).name != policy.env.name:
+        raise OradError(f"{args.run_dir} is a {policy.env.gym_id} run, not {get_env(args.env).gym_id}")
+    robust = None
+    if "robust_critic" in names:
+        rc_config.validate(policy.env.max_episode_steps)
+        params, info = robust_critic_params(policy, args.run_dir, rc_config, seed=args.attack_seed, log=_log(args))
+        robust = (robust_q(rc_config), params)
+    rows = []
+    log = _log(args)
+    for eps in args.eps:
+        config = AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size,
+                              clip_to_data_range=not args.no_range_clip)
+        for name in names:
+            if name == "clean" and rows and any(r["attack"] == "clean" for r in rows):
+                continue  # clean does not depend on eps
+            result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed, reference=args.ref,
+                              attack=name, attack_config=config, attack_seed=args.attack_seed, robust_critic=robust)
+            row = result.summary()
+            rows.append(row)
+            log(f"{name:>15} eps {row['eps']:<5g} normalized {row['normalized_mean']:7.2f} +- {row['normalized_std']:.2f}")
+    clean = next((r["normalized_mean"] for r in rows if r["attack"] == "clean"), None)
+    for r in rows:
+        r["change_vs_clean"] = (r["normalized_mean"] - clean) / abs(clean) if clean else None
+    report = {"run_dir": args.run_dir, "env": policy.env.name, "episodes": args.episodes, "env_seed": args.env_seed,
+              "attack_seed": args.attack_seed, "pgd_steps": args.steps, "step_size": args.step_size,
+              "reference": args.ref, "results": rows}
+    tag = "_".join(names) + "_eps" + "_".join(f"{e:g}" for e in args.eps)
+    fileio.write_json(Path(args.run_dir).expanduser() / "attacks" / f"{tag}_{args.episodes}ep.json", report)
+    if args.json:
+        _print_json(report)
+    else:
+        print(f"{policy.env.gym_id}: {args.episodes} episodes x {len(policy.seeds)} seed(s), PGD {args.steps} steps "
+              f"of {args.step_size:g}; normalized against {args.ref}")
+        print(f"{'attack':>15} {'eps':>6} {'return':>9} {'normalized':>11} {'+- std':>7} {'vs clean':>9}")
+        for r in rows:
+            change = f"{100 * r['change_vs_clean']:+.0f}%" if r["change_vs_clean"] is not None else "-"
+            print(f"{r['attack']:>15} {r['eps']:>6g} {r['return_mean']:>9.1f} {r['normalized_mean']:>11.2f} "
+                  f"{r['normalized_std']:>7.2f} {change:>9}")
+    return 0
+
+
 # ---- parser -------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
@@ -390,6 +455,38 @@ def build_parser() -> argparse.ArgumentParser:
                             "zoo's own gymnasium v5 random/expert returns")
     evaluation.add_argument("--json", action="store_true", help="print machine-readable JSON")
     evaluation.set_defaults(func=cmd_eval)
+    attack = commands.add_parser(
+        "attack", help="evaluate a trained run under observation attacks (and eps sweeps)",
+        description="Evaluate a trained run clean and under observation attacks applied at every step: random "
+        "(Gaussian, as the paper writes it), random_uniform (the authors' code), critic (argmin Q(s, pi(s~))), "
+        "robust_critic (the same with Q_R fitted on test rollouts, cached in RUN_DIR), actor (MAD). The eps-ball "
+        "is in normalized observation units (raw radius eps * std). Several --eps values give a robustness curve.",
+        epilog="examples:\n  orad attack runs/hop --attacks clean,random,critic,actor --eps 0.05 --episodes 10\n"
+        "  orad attack runs/hop --attacks all --eps 0,0.05,0.1,0.2 --json > curve.json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    attack.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
+    attack.add_argument("--attacks", default="clean,random,critic,robust_critic,actor",
+                        help="comma-separated: clean, random, random_uniform, critic, robust_critic, actor, or 'all'")
+    attack.add_argument("--eps", type=_parse_floats, default=(0.05,), help="ball radius, or a list (default: 0.05)")
+    attack.add_argument("--steps", type=int, default=5, help="PGD steps (default: 5)")
+    attack.add_argument("--step-size", type=float, default=0.01, help="PGD step size (default: 0.01)")
+    attack.add_argument("--no-range-clip", action="store_true", help="do not clip s~ to the data's observation range")
+    attack.add_argument("--episodes", type=int, default=10, help="episodes per seed (default: 10)")
+    attack.add_argument("--env-seed", type=int, default=12345, help="seed of the first episode (default: 12345)")
+    attack.add_argument("--attack-seed", type=int, default=0, help="seed of the attacks' randomness (default: 0)")
+    attack.add_argument("--env", default=None, help="refuse the run unless it is for this environment")
+    attack.add_argument("--ref", choices=("d4rl", "v5"), default="d4rl", help="score reference (default: d4rl)")
+    from orad.robust_critic import RobustCriticConfig
+
+    rc = attack.add_argument_group("robust critic (Q_R) options")
+    for field in dataclasses.fields(RobustCriticConfig):
+        kind = field_types(RobustCriticConfig)[field.name]
+        if kind in (int, float):
+            rc.add_argument(f"--rc-{field.name.replace('_', '-')}", dest=f"rc_{field.name}", type=kind, default=None,
+                            help=f"{field.metadata['help']} (default: {field.default})")
+    attack.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    attack.add_argument("--quiet", action="store_true", help="no log lines on stderr")
+    attack.set_defaults(func=cmd_attack)
     return parser
 
 

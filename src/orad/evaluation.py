@@ -1,16 +1,21 @@
-"""Batched, seeded evaluation in gymnasium v5 environments.
+"""Batched, seeded evaluation in gymnasium v5 environments, clean or under an observation attack.
 
-All episodes of all seeds step together: one environment per (seed, episode), one jitted actor call per time
-step for the whole (S, E) batch. Episode e of every seed starts from `env_seed + e` (the authors evaluate
-with seeds 12345 + i), so seeds are compared on the same start states and a rerun gives the same returns.
+All episodes of all seeds step together: one environment per (seed, episode), one jitted call per time step
+for the whole (S, E) batch (attack included: each seed's attack uses that seed's own networks). Episode e of
+every seed starts from `env_seed + e` (the authors evaluate with seeds 12345 + i) and the attack's randomness
+at step t is `fold_in(key(attack_seed), t)`, so a rerun gives the same returns. Under attack the largest
+perturbation actually applied is measured at every step and checked against eps.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from orad.attacks import AttackConfig, AttackModel, make_attack
 from orad.envs import make_env
 from orad.errors import ConfigError
 from orad.policy import Policy
@@ -27,6 +32,9 @@ class EvalResult:
     lengths: np.ndarray  # (S, E) episode lengths
     normalized: np.ndarray  # (S, E) normalized scores against `reference`
     reference: str = "d4rl"
+    attack: str = "clean"
+    eps: float = 0.0
+    max_perturbation: float = 0.0  # largest |s~ - s|_inf applied, normalized units (checked <= eps)
 
     def summary(self) -> dict:
         return {
@@ -38,6 +46,9 @@ class EvalResult:
             "normalized_mean": float(self.normalized.mean()),
             "normalized_std": float(self.normalized.std()),
             "reference": self.reference,
+            "attack": self.attack,
+            "eps": self.eps,
+            "max_perturbation": self.max_perturbation,
             "per_seed": [
                 {"seed": s, "return_mean": float(r.mean()), "normalized_mean": float(n.mean()),
                  "length_mean": float(l.mean())}
@@ -49,8 +60,40 @@ class EvalResult:
         }
 
 
+def attacked_actor(policy: Policy, attack: str, config: AttackConfig, attack_seed: int = 0,
+                   robust_critic=None):
+    """A function (raw obs (S, E, o), t) -> (actions, max perturbation) applying `attack` before the actor.
+
+    `robust_critic` is (Q_R function, Q_R params with a leading seed axis) for the robust_critic attack.
+    """
+    lower, upper = policy.obs_bounds_normalized if config.clip_to_data_range else (None, None)
+    robust_q, robust_params = robust_critic if robust_critic is not None else (None, None)
+    model = AttackModel(actor=policy.act_normalized, q=policy.q_value, robust_q=robust_q)
+    attack_fn = make_attack(attack, model, config, jnp.asarray(lower) if lower is not None else None,
+                            jnp.asarray(upper) if upper is not None else None)
+    params = {"actor": policy.actor_params, "critic": policy.critic_params}
+    if robust_params is not None:
+        params["robust_critic"] = robust_params
+
+    @jax.jit
+    def step(params, raw_obs, key):
+        obs = (raw_obs - policy.obs_mean) / policy.obs_std
+        perturbed = jax.vmap(attack_fn)(params, obs, jax.random.split(key, obs.shape[0]))
+        actions = jax.vmap(policy.act_normalized)(params["actor"], perturbed)
+        return actions, jnp.abs(perturbed - obs).max()
+
+    base_key = jax.random.key(attack_seed)
+
+    def act(raw_obs: np.ndarray, t: int):
+        actions, deviation = step(params, jnp.asarray(raw_obs), jax.random.fold_in(base_key, t))
+        return np.asarray(actions), float(deviation)
+
+    return act
+
+
 def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEED, max_steps: int | None = None,
-             reference: str = "d4rl") -> EvalResult:
+             reference: str = "d4rl", attack: str = "clean", attack_config: AttackConfig | None = None,
+             attack_seed: int = 0, robust_critic=None) -> EvalResult:
     """Run `episodes` episodes per seed of `policy`; raw returns and scores normalized against `reference`
     ("d4rl": D4RL's constants, comparable with the paper; "v5": the zoo's own v5 random/expert returns)."""
     if not isinstance(episodes, int) or episodes <= 0:
@@ -59,6 +102,12 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
         raise ConfigError(f"--env-seed must be a non-negative integer (got {env_seed!r})")
     spec = policy.env
     reference_returns(spec, reference)  # fail early on an unknown reference or a missing zoo entry
+    attack_config = (attack_config or AttackConfig()).validate()
+    if attack == "clean":
+        act = lambda raw_obs, t: (policy.act_all_seeds(raw_obs), 0.0)  # noqa: E731
+    else:
+        act = attacked_actor(policy, attack, attack_config, attack_seed, robust_critic)
+    max_perturbation = 0.0
     n_seeds = len(policy.seeds)
     horizon = max_steps or spec.max_episode_steps
     envs = [[make_env(spec) for _ in range(episodes)] for _ in range(n_seeds)]
@@ -69,8 +118,9 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     returns = np.zeros((n_seeds, episodes))
     lengths = np.zeros((n_seeds, episodes), np.int64)
     alive = np.ones((n_seeds, episodes), bool)
-    for _ in range(horizon):
-        actions = policy.act_all_seeds(obs)  # finished episodes keep their last obs: fixed shapes, one compile
+    for t in range(horizon):
+        actions, deviation = act(obs, t)  # finished episodes keep their last obs: fixed shapes, one compile
+        max_perturbation = max(max_perturbation, deviation)
         for s, e in zip(*np.nonzero(alive)):
             next_obs, reward, terminated, truncated, _ = envs[s][e].step(actions[s, e])
             obs[s, e] = next_obs
@@ -83,4 +133,7 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     for row in envs:
         for env in row:
             env.close()
-    return EvalResult(spec.name, policy.seeds, returns, lengths, normalized_score(spec, returns, reference), reference)
+    if max_perturbation > attack_config.eps + 1e-5:  # the threat model is checked, not assumed
+        raise AssertionError(f"attack {attack} left the eps-ball: |s~ - s| = {max_perturbation} > {attack_config.eps}")
+    return EvalResult(spec.name, policy.seeds, returns, lengths, normalized_score(spec, returns, reference), reference,
+                      attack, attack_config.eps if attack != "clean" else 0.0, max_perturbation)

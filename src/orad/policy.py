@@ -33,8 +33,24 @@ class Policy:
     env: EnvSpec
     seeds: tuple[int, ...]
     actor_params: Any  # pytree, leading axis = seeds
+    critic_params: Any  # pytree, leading axis = seeds
     obs_mean: np.ndarray
     obs_std: np.ndarray
+    obs_min: np.ndarray  # range of the training data's observations (raw units)
+    obs_max: np.ndarray
+
+    @property
+    def obs_bounds_normalized(self) -> tuple[np.ndarray, np.ndarray]:
+        """The data's observation range in the normalized space the networks (and the attacks) work in."""
+        return self.normalize(self.obs_min), self.normalize(self.obs_max)
+
+    def q_value(self, params, obs_norm, action):
+        """Q of one seed's critic (the one attacks target) on normalized observations."""
+        return self.algo.q_value(self.algo_config, params, obs_norm, action)
+
+    def act_normalized(self, params, obs_norm):
+        """One seed's action on normalized observations (what attacks differentiate through)."""
+        return self.algo.act(self.algo_config, params, obs_norm)
 
     def normalize(self, obs):
         return (obs - self.obs_mean) / self.obs_std
@@ -84,13 +100,17 @@ def load_policy(run_dir: str | os.PathLike) -> Policy:
     template_state = jax.vmap(lambda k: algo.init(algo_config, k, env.obs_dim, env.act_dim))(
         jnp.stack([jax.random.key(0)] * len(seeds))
     )
-    params, _ = checkpoint.load(run.policy_file, algo.actor_params(template_state))
+    template = {"actor": algo.actor_params(template_state), "critic": algo.critic_params(template_state)}
+    params, _ = checkpoint.load(run.policy_file, template)
     return Policy(
         algo=algo,
         algo_config=algo_config,
         env=env,
         seeds=seeds,
-        actor_params=params,
+        actor_params=params["actor"],
+        critic_params=params["critic"],
         obs_mean=np.asarray(meta["obs_mean"], np.float32),
         obs_std=np.asarray(meta["obs_std"], np.float32),
+        obs_min=np.asarray(meta["obs_min"], np.float32),
+        obs_max=np.asarray(meta["obs_max"], np.float32),
     )

@@ -31,7 +31,11 @@ class Transition(struct.PyTreeNode):
         return self.reward.shape[0]
 
 
-def sample(data: Transition, key: jax.Array, batch_size: int) -> Transition:
-    """Uniformly sample `batch_size` transitions with replacement (as TD3+BC's replay buffer does)."""
-    idx = jax.random.randint(key, (batch_size,), 0, data.size)
+def sample(data: Transition, key: jax.Array, batch_size: int, size=None) -> Transition:
+    """Uniformly sample `batch_size` transitions with replacement (as TD3+BC's replay buffer does).
+
+    `size` (may be traced) restricts sampling to the first `size` rows: a growing replay buffer keeps one
+    fixed shape, so its compiled update is not rebuilt every time the buffer grows.
+    """
+    idx = jax.random.randint(key, (batch_size,), 0, data.size if size is None else size)
     return jax.tree.map(lambda x: jnp.take(x, idx, axis=0), data)

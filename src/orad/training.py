@@ -209,7 +209,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
         raise
     bar.close()
 
-    save_policy(run, algo, algo_config, state, config.seeds, env_spec.name, obs_mean, obs_std)
+    save_policy(run, algo, algo_config, state, config.seeds, env_spec.name, dataset)
     result = {
         "steps": step,
         "seeds": list(config.seeds),
@@ -224,7 +224,10 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     return _result_from_json(run, result, resumed_from)
 
 
-def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, obs_mean, obs_std) -> None:
+def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, dataset: Dataset) -> None:
+    """The trained actors and critics of all seeds with the data's observation statistics: the normalization
+    the policy needs, and the observation range attacks may clip perturbed observations to."""
+    obs_mean, obs_std = dataset.observation_stats()
     meta = {
         "algo": algo.name,
         "algo_config": _jsonable(algo_config),
@@ -232,8 +235,11 @@ def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: st
         "seeds": list(seeds),
         "obs_mean": obs_mean.tolist(),
         "obs_std": obs_std.tolist(),
+        "obs_min": dataset.observations.min(axis=0).tolist(),
+        "obs_max": dataset.observations.max(axis=0).tolist(),
     }
-    checkpoint.save(run.policy_file, algo.actor_params(state), meta)
+    params = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
+    checkpoint.save(run.policy_file, params, meta)
 
 
 def _check_finite(metrics: dict, step: int, seeds, run: RunDir) -> None:

@@ -22,6 +22,8 @@ class Algorithm:
     update: Callable[..., Any]  # (config, state, data: Transition) -> (state, metrics); pure, jittable
     act: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action
     actor_params: Callable[[Any], Any]  # state -> the parameters `act` needs
+    critic_params: Callable[[Any], Any]  # state -> the parameters `q_value` needs
+    q_value: Callable[..., Any]  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks target
     steps_per_update: Callable[[Any], int]  # gradient steps one `update` call performs
 
 
@@ -33,6 +35,8 @@ ALGORITHMS: dict[str, Algorithm] = {
         update=td3bc.update,
         act=td3bc.act,
         actor_params=lambda state: state.actor,
+        critic_params=lambda state: state.critic,
+        q_value=td3bc.q_value,
         steps_per_update=td3bc.steps_per_update,
     ),
 }

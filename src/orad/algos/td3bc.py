@@ -104,6 +104,12 @@ def state_act_dim(state: TD3BCState) -> int:
     return jax.tree.leaves(state.actor)[-1].shape[-1]  # the bias of the actor's last layer
 
 
+def q_value(config: TD3BCConfig, critic_params: Any, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+    """Q1(s, a) for normalized observations (B, obs_dim): the critic the attacks use (as the authors did)."""
+    q1_params = jax.tree.map(lambda p: p[:1], critic_params)
+    return CriticEnsemble(config.hidden, num=1).apply({"params": q1_params}, obs, action)[0]
+
+
 def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, target: jnp.ndarray):
     critic = _critic_net(config)
 

@@ -80,7 +80,8 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
 
     def device_view(self) -> replay.Transition:
-        return replay.Transition(**{k: jnp.asarray(v[: self.size]) for k, v in self.arrays.items()})
+        """All `capacity` rows (fixed shape: one compilation); only the first `size` are ever sampled."""
+        return replay.Transition(**{k: jnp.asarray(v) for k, v in self.arrays.items()})
 
     def save(self, path: Path) -> None:
         with fileio.atomic_path(path) as tmp:
@@ -95,16 +96,16 @@ class ReplayBuffer:
 
 
 def _update_loop(config: sac.SACConfig):
-    def run(state, data, n_updates: int):
+    def run(state, data, size, n_updates: int):
         def body(s, _):
             rng, key = jax.random.split(s.rng)
-            batch = replay.sample(data, key, config.batch_size)
+            batch = replay.sample(data, key, config.batch_size, size)
             return sac.update(config, s.replace(rng=rng), batch)
 
         state, metrics = jax.lax.scan(body, state, None, length=n_updates)
         return state, jax.tree.map(lambda m: m.mean(), metrics)
 
-    return jax.jit(run, static_argnums=2)
+    return jax.jit(run, static_argnums=3)
 
 
 def snapshot_params(params):
@@ -227,7 +228,7 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print, warm_s
                 obs, _ = env.reset(seed=config.seed * 1_000_003 + episodes)
         metrics = {}
         if step >= config.warmup_steps:
-            state, metrics = updates(state, buffer.device_view(), config.steps_per_loop)
+            state, metrics = updates(state, buffer.device_view(), jnp.int32(buffer.size), config.steps_per_loop)
             metrics = {k: float(v) for k, v in metrics.items()}
         elapsed += time.perf_counter() - started
         row = {"step": step, "episodes": episodes, "recent_return": float(np.mean(recent_returns or [0.0])),

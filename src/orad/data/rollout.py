@@ -9,6 +9,7 @@ never a terminal, as in D4RL.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -25,6 +26,7 @@ KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", 
 ActFn = Callable[[np.ndarray, int], tuple[np.ndarray, np.ndarray]]  # (obs (B, o), t) -> (actions, log_probs)
 
 
+@functools.lru_cache(maxsize=None)  # one compiled policy per config: many snapshots are rolled out per run
 def _policy_fn(config: sac.SACConfig):
     @jax.jit
     def policy(params, obs, key):

@@ -1,0 +1,212 @@
+"""Q_R for the robust critic attack (paper Sec. 4.2): a critic of the deployed policy fitted on test rollouts.
+
+The attacker examines the policy in the test environment with a small budget (paper: 10k transitions; the
+authors' code: 100k with Gaussian exploration noise 0.1 and 150k TD steps), then fits, SARSA-style,
+    L_R = E[(r + gamma (1 - done) Q'_R(s', pi(s')) - Q_R(s, a))^2]
+        + lambda E[max_{a^ in B(a, eps_a)} (Q_R(s, a^) - Q_R(s, a))^2]
+with a target network (Polyak tau) and the inner max by PGD on the action (inside the action bound). The
+next action is the deployed policy's own pi(s'), so Q_R estimates the value of the policy under attack.
+Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from orad import checkpoint, replay
+from orad.envs import make_env
+from orad.errors import ConfigError
+from orad.nets import CriticEnsemble
+from orad.options import option
+from orad.policy import Policy
+
+
+@dataclass(frozen=True)
+class RobustCriticConfig:
+    transitions: int = option(10_000, "examination budget: test-environment transitions per seed (paper: 10k)")
+    episodes: int = option(10, "parallel examination episodes per seed (each runs back to back)")
+    exploration_noise: float = option(0.1, "std of Gaussian action noise while examining (authors' code)")
+    fit_steps: int = option(20_000, "TD steps fitting Q_R (authors' code: 150k)")
+    batch_size: int = option(256, "mini-batch size of the fit")
+    lr: float = option(3e-4, "Adam learning rate of the fit")
+    discount: float = option(0.99, "discount factor")
+    tau: float = option(0.005, "Polyak rate of Q_R's target network")
+    smoothing: float = option(1.0, "lambda: weight of the action-smoothness term")
+    action_eps: float = option(0.05, "radius of B(a, eps_a) in action units")
+    action_steps: int = option(5, "PGD steps of the inner max over actions")
+    hidden: tuple[int, ...] = option((256, 256), "hidden widths of Q_R")
+
+    def validate(self, max_episode_steps: int) -> RobustCriticConfig:
+        for name in ("transitions", "episodes", "fit_steps", "batch_size"):
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"robust critic: {name} must be positive (got {getattr(self, name)})")
+        if self.transitions > self.episodes * max_episode_steps * 100:
+            raise ConfigError(
+                f"robust critic: a buffer of {self.transitions} transitions needs more than the 100 episodes per "
+                f"examination slot allow ({self.episodes} slots x {max_episode_steps} steps x 100); raise --rc-episodes"
+            )
+        return self
+
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _q_net(config: RobustCriticConfig) -> CriticEnsemble:
+    return CriticEnsemble(config.hidden, num=1)
+
+
+def robust_q(config: RobustCriticConfig):
+    """Q_R(params, obs, action) -> (B,), as the attacks call it."""
+    def q(params, obs, action):
+        return _q_net(config).apply({"params": params}, obs, action)[0]
+
+    return q
+
+
+def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> replay.Transition:
+    """`transitions` examination transitions per seed (normalized as the policy sees them); leading axis = seeds.
+
+    Each seed's policy runs `episodes` environments back to back with Gaussian action noise; all seeds step
+    together so one jitted actor call serves the whole (seeds, episodes) batch.
+    """
+    spec, n_seeds, slots = policy.env, len(policy.seeds), config.episodes
+    per_slot = -(-config.transitions // slots)
+    rng = np.random.default_rng(seed)
+    envs = [[make_env(spec) for _ in range(slots)] for _ in range(n_seeds)]
+    obs = np.stack([[env.reset(seed=seed * 10_000 + e)[0] for e, env in enumerate(row)] for row in envs])
+    obs = obs.astype(np.float32)
+    resets = 0
+    rows = {k: [] for k in ("obs", "action", "reward", "next_obs", "done")}
+    for _ in range(per_slot):
+        action = policy.act_all_seeds(obs)
+        action = np.clip(action + config.exploration_noise * rng.standard_normal(action.shape), -1.0, 1.0)
+        step_rows = {"obs": obs.copy(), "action": action.astype(np.float32),
+                     "reward": np.zeros((n_seeds, slots), np.float32), "next_obs": np.zeros_like(obs),
+                     "done": np.zeros((n_seeds, slots), np.float32)}
+        for s in range(n_seeds):
+            for e in range(slots):
+                o, r, terminated, truncated, _ = envs[s][e].step(action[s, e])
+                step_rows["next_obs"][s, e], step_rows["reward"][s, e] = o, r
+                step_rows["done"][s, e] = float(terminated)
+                if terminated or truncated:
+                    resets += 1
+                    o, _ = envs[s][e].reset(seed=seed * 10_000 + slots + resets)
+                obs[s, e] = o
+        for key, value in step_rows.items():
+            rows[key].append(value)
+    for row in envs:
+        for env in row:
+            env.close()
+
+    def per_seed(key):  # (T, S, E, ...) -> (S, T * E, ...)[:, :transitions]
+        array = np.stack(rows[key], axis=1)
+        return array.reshape(n_seeds, -1, *array.shape[3:])[:, : config.transitions]
+
+    return replay.Transition(
+        obs=jnp.asarray(policy.normalize(per_seed("obs"))),
+        action=jnp.asarray(per_seed("action")),
+        reward=jnp.asarray(per_seed("reward")),
+        next_obs=jnp.asarray(policy.normalize(per_seed("next_obs"))),
+        done=jnp.asarray(per_seed("done")),
+    )
+
+
+def _max_action_gap(q, params, obs, action, config: RobustCriticConfig):
+    """max over a^ in B(a, eps_a) ∩ [-1, 1] of (Q_R(s, a^) - Q_R(s, a))^2, the inner max found by PGD."""
+    lo = jnp.maximum(action - config.action_eps, -1.0)
+    hi = jnp.minimum(action + config.action_eps, 1.0)
+    q_clean = jax.lax.stop_gradient(q(params, obs, action))
+    gap = lambda a: ((q(params, obs, a) - q_clean) ** 2).sum()  # noqa: E731
+    step = 2.5 * config.action_eps / max(config.action_steps, 1)
+    a_hat = jax.lax.fori_loop(
+        0, config.action_steps, lambda _, a: jnp.clip(a + step * jnp.sign(jax.grad(gap)(a)), lo, hi), action
+    )
+    a_hat = jax.lax.stop_gradient(a_hat)
+    return ((q(params, obs, a_hat) - q(params, obs, action)) ** 2).mean()
+
+
+def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, seed: int, chunks: int = 10):
+    """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, TD and relative TD error
+    per chunk)."""
+    q = robust_q(config)
+    adam = optax.adam(config.lr)
+    obs_dim, act_dim = buffers.obs.shape[-1], buffers.action.shape[-1]
+
+    def init(key):
+        params = _q_net(config).init(key, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"]
+        return params, params, adam.init(params)
+
+    n_seeds = len(policy.seeds)
+    keys = jax.random.split(jax.random.key(seed), n_seeds)
+    state = jax.vmap(init)(keys)
+    per_chunk = max(1, config.fit_steps // chunks)
+
+    @jax.jit
+    def chunk(state, actor_params, buffer, step_keys):
+        def one_seed(st, ap, buf, ks):
+            def body(carry, key):
+                params, target, opt = carry
+                batch = replay.sample(buf, key, config.batch_size)
+                next_q = q(target, batch.next_obs, policy.act_normalized(ap, batch.next_obs))
+                y = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
+
+                def loss_fn(p):
+                    td = ((q(p, batch.obs, batch.action) - y) ** 2).mean()
+                    return td + config.smoothing * _max_action_gap(q, p, batch.obs, batch.action, config), td
+
+                (_, td), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+                updates, opt = adam.update(grads, opt, params)
+                params = optax.apply_updates(params, updates)
+                # Relative TD error: the squared TD error over the squared targets. The absolute error grows
+                # while the values rise from 0 to their scale; the relative one measures how well Q_R fits.
+                return (params, optax.incremental_update(params, target, config.tau), opt), (td, td / (y**2).mean())
+
+            st, (tds, relative) = jax.lax.scan(body, st, ks)
+            return st, (tds.mean(), relative.mean())
+
+        return jax.vmap(one_seed)(state, actor_params, buffer, step_keys)
+
+    td_errors, relative_errors = [], []
+    base = jax.random.key(seed + 1)
+    for c in range(chunks):
+        step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
+        state, (td, relative) = chunk(state, policy.actor_params, buffers, step_keys)
+        td_errors.append(np.asarray(td))
+        relative_errors.append(np.asarray(relative))
+    # params (S, ...); squared TD error and relative TD error per chunk, (S, chunks) each
+    return state[0], np.stack(td_errors, axis=1), np.stack(relative_errors, axis=1)
+
+
+def cache_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
+    return Path(run_dir) / "robust_critic" / f"qr_{config.key()}_seed{seed}.msgpack"
+
+
+def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCriticConfig, seed: int = 0,
+                         log=lambda _: None):
+    """Q_R parameters for every seed of `policy` (leading axis = seeds), fitted once and cached in `run_dir`."""
+    config.validate(policy.env.max_episode_steps)
+    path = cache_file(run_dir, config, seed)
+    obs_dim, act_dim = policy.env.obs_dim, policy.env.act_dim
+    template = jax.vmap(lambda k: _q_net(config).init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"])(
+        jax.random.split(jax.random.key(0), len(policy.seeds)))
+    if path.is_file():
+        return checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
+    log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
+        f"{config.fit_steps} TD steps (cached in {path.parent})")
+    buffers = collect(policy, config, seed)
+    params, td_errors, relative = fit(policy, buffers, config, seed)
+    info = {"config": asdict(config), "td_error_per_chunk": td_errors.tolist(),
+            "relative_td_error_per_chunk": relative.tolist(), "seed": seed}
+    checkpoint.save(path, params, {"seed": seed})
+    from orad import fileio
+
+    fileio.write_json(path.with_suffix(".json"), info)
+    return params, info

@@ -1,0 +1,163 @@
+"""Attacks: the eps-ball bound (property-based), PGD against an analytic worst case, and on a trained run."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import orad
+from orad import cli
+from orad.attacks import ATTACKS, AttackConfig, AttackModel, make_attack
+from orad.data import d4rl
+from orad.nets import CriticEnsemble, DeterministicActor
+from orad.robust_critic import RobustCriticConfig, collect, fit, robust_q
+
+OBS, ACT = 4, 2
+_ACTOR = DeterministicActor((8,), ACT)
+_CRITIC = CriticEnsemble((8,), num=1)
+
+
+def _random_model_and_params(seed: int):
+    k1, k2, k3 = jax.random.split(jax.random.key(seed), 3)
+    obs, act = jnp.zeros((1, OBS)), jnp.zeros((1, ACT))
+    params = {"actor": _ACTOR.init(k1, obs)["params"], "critic": _CRITIC.init(k2, obs, act)["params"],
+              "robust_critic": _CRITIC.init(k3, obs, act)["params"]}
+    q = lambda p, s, a: _CRITIC.apply({"params": p}, s, a)[0]  # noqa: E731
+    model = AttackModel(actor=lambda p, s: _ACTOR.apply({"params": p}, s), q=q, robust_q=q)
+    return model, params
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 1000),
+    eps=st.floats(0.0, 0.5),
+    steps=st.integers(0, 6),
+    step_size=st.floats(0.0, 0.3),
+    bounded=st.booleans(),
+    name=st.sampled_from(ATTACKS),
+)
+def test_every_attack_stays_inside_the_ball_and_the_bounds(seed, eps, steps, step_size, bounded, name):
+    model, params = _random_model_and_params(seed)
+    obs = jax.random.normal(jax.random.key(seed + 1), (16, OBS)) * 2.0
+    lower, upper = (jnp.full(OBS, -1.0), jnp.full(OBS, 1.5)) if bounded else (None, None)
+    config = AttackConfig(eps=eps, steps=steps, step_size=step_size)
+    attack = make_attack(name, model, config, lower, upper)
+    perturbed = attack(params, obs, jax.random.key(seed + 2))
+    assert float(jnp.abs(perturbed - obs).max()) <= eps + 1e-6
+    if bounded:  # inside the range, except where the clean observation itself lies outside it
+        assert bool(jnp.all((perturbed >= jnp.minimum(lower, obs) - 1e-6) & (perturbed <= jnp.maximum(upper, obs) + 1e-6)))
+
+
+def test_pgd_critic_attack_reaches_the_analytic_worst_corner():
+    """Linear actor pi(s) = s A and linear critic Q(s, a) = a.w: min over the ball of w.(s~ A) is at
+    s - eps * sign(A w), a corner of the box; sign-gradient PGD must land exactly there."""
+    rng = np.random.default_rng(0)
+    a_matrix, w = jnp.asarray(rng.normal(size=(OBS, ACT))), jnp.asarray(rng.normal(size=ACT))
+    model = AttackModel(actor=lambda p, s: s @ p, q=lambda p, s, a: a @ p)
+    obs = jnp.asarray(rng.normal(size=(32, OBS)))
+    config = AttackConfig(eps=0.05, steps=12, step_size=0.01)  # 12 steps of 0.01 cross the whole ball
+    attack = make_attack("critic", model, config)
+    perturbed = attack({"actor": a_matrix, "critic": w}, obs, jax.random.key(0))
+    corner = obs - 0.05 * jnp.sign(a_matrix @ w)
+    np.testing.assert_allclose(perturbed, corner, atol=1e-6)
+    # With bounds the worst point is the corner clipped into the box.
+    upper = obs.max(axis=0) - 0.01
+    bounded = make_attack("critic", model, config, None, upper)({"actor": a_matrix, "critic": w}, obs,
+                                                                jax.random.key(0))
+    np.testing.assert_allclose(bounded, jnp.minimum(corner, jnp.maximum(upper, obs)), atol=1e-6)
+
+
+def test_actor_attack_with_sigma_inverse_weights_dimensions():
+    model = AttackModel(actor=lambda p, s: s[:, :ACT], q=lambda p, s, a: a.sum(-1))
+    obs = jnp.zeros((3, OBS))
+    config = AttackConfig(eps=0.1, steps=20, step_size=0.02)
+    perturbed = make_attack("actor", model, config, sigma_inv=jnp.diag(jnp.array([100.0, 0.01])))(
+        {"actor": None}, obs, jax.random.key(1))
+    assert np.allclose(np.abs(perturbed[:, 0]), 0.1, atol=1e-6)  # the heavily weighted dimension goes to the edge
+
+
+@pytest.mark.slow
+def test_on_a_trained_run_critic_and_actor_attacks_beat_random(trained_run, small_dataset_path):
+    policy = orad.load_policy(trained_run)
+    dataset = d4rl.read(small_dataset_path)
+    obs = jnp.asarray(policy.normalize(dataset.observations[::20][:256]))
+    params = {"actor": jax.tree.map(lambda p: p[0], policy.actor_params),
+              "critic": jax.tree.map(lambda p: p[0], policy.critic_params)}
+    model = AttackModel(actor=policy.act_normalized, q=policy.q_value)
+    config = AttackConfig()  # the paper's eps 0.05, 5 steps of 0.01
+    perturbed = {name: make_attack(name, model, config)(params, obs, jax.random.key(0))
+                 for name in ("random", "critic", "actor")}
+    q_after = {n: float(policy.q_value(params["critic"], obs, policy.act_normalized(params["actor"], x)).mean())
+               for n, x in perturbed.items()}
+    assert q_after["critic"] < q_after["random"], q_after
+    clean_action = policy.act_normalized(params["actor"], obs)
+    moved = {n: float(jnp.linalg.norm(policy.act_normalized(params["actor"], x) - clean_action, axis=-1).mean())
+             for n, x in perturbed.items()}
+    assert moved["actor"] > moved["random"], moved
+
+
+@pytest.mark.slow
+def test_robust_critic_td_error_falls_during_its_fit(trained_run):
+    policy = orad.load_policy(trained_run)
+    # The relative TD error (squared TD error / squared target) is the fit's measure: the absolute one first
+    # grows while the values rise from 0 to their scale (~100 here with gamma 0.99).
+    config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
+    buffers = collect(policy, config, seed=0)
+    assert buffers.obs.shape == (2, 2000, 11)
+    params, td_errors, relative = fit(policy, buffers, config, seed=0)
+    assert td_errors.shape == relative.shape == (2, 10)
+    assert (relative[:, -1] < 0.2 * relative[:, 0]).all(), relative
+    q = robust_q(config)(jax.tree.map(lambda p: p[0], params), buffers.obs[0][:5], buffers.action[0][:5])
+    assert q.shape == (5,) and bool(jnp.isfinite(q).all())
+
+
+@pytest.mark.slow
+def test_attacked_evaluation_is_reproducible_and_checks_the_bound(trained_run):
+    policy = orad.load_policy(trained_run)
+    config = AttackConfig(eps=0.2)
+    first = orad.evaluate(policy, episodes=2, attack="critic", attack_config=config, max_steps=200)
+    second = orad.evaluate(policy, episodes=2, attack="critic", attack_config=config, max_steps=200)
+    np.testing.assert_array_equal(first.returns, second.returns)
+    assert 0.0 < first.max_perturbation <= 0.2 + 1e-5
+    noisy = [orad.evaluate(policy, episodes=2, attack="random", attack_config=config, attack_seed=s, max_steps=200)
+             for s in (0, 0, 1)]
+    np.testing.assert_array_equal(noisy[0].returns, noisy[1].returns)
+    assert not np.array_equal(noisy[0].returns, noisy[2].returns)
+
+
+@pytest.mark.slow
+def test_attack_cli_table_json_and_bad_input(trained_run, capsys):
+    args = ["attack", str(trained_run), "--attacks", "clean,random,actor", "--eps", "0.05,0.1", "--episodes", "2",
+            "--json", "--quiet"]
+    assert cli.main(args) == 0
+    import json
+
+    report = json.loads(capsys.readouterr().out)
+    keys = [(r["attack"], r["eps"]) for r in report["results"]]
+    assert keys == [("clean", 0.0), ("random", 0.05), ("actor", 0.05), ("random", 0.1), ("actor", 0.1)]
+    for r in report["results"]:
+        assert r["max_perturbation"] <= r["eps"] + 1e-5
+    bad = [
+        (["--attacks", "critic,fgsm"], "unknown attack(s) fgsm; valid: clean, random"),
+        (["--eps", "-0.1"], "--eps must be a non-negative number (got -0.1)"),
+        (["--steps", "-2"], "--steps must be a non-negative integer (got -2)"),
+        (["--attacks", "robust_critic", "--rc-transitions", "99999999"], "raise --rc-episodes"),
+        (["--env", "walker2d"], "is a Hopper-v5 run, not Walker2d-v5"),
+    ]
+    for extra, message in bad:
+        assert cli.main(["attack", str(trained_run), "--episodes", "1", *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err, (extra, err)
+    assert cli.main(["attack", "/no/such/run"]) == 2
+    assert "no such run directory" in capsys.readouterr().err
+
+
+def test_attack_config_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        AttackConfig().eps = 1.0
