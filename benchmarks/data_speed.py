@@ -76,32 +76,35 @@ def build_seconds(workdir: Path, env: str, transitions: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--build-transitions", type=int, default=1_000_000)
+    parser.add_argument("--only", choices=("sac", "build"), default=None, help="measure (and rewrite) one section")
     parser.add_argument("--no-write", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
         os.environ["ORAD_ZOO"] = str(workdir / "zoo")
         throwaway_zoo(workdir / "zoo")
-        sac_rate = sac_steps_per_s(workdir)
-        builds = {env: build_seconds(workdir, env, args.build_transitions) for env in ("hopper", "halfcheetah", "walker2d")}
+        sac_rate = sac_steps_per_s(workdir) if args.only in (None, "sac") else None
+        builds = ({env: build_seconds(workdir, env, args.build_transitions) for env in ("hopper", "halfcheetah", "walker2d")}
+                  if args.only in (None, "build") else None)
     n = args.build_transitions
     print(json.dumps({"sac_steps_per_s": sac_rate, "build_seconds": builds, "transitions": n}, indent=2))
     if args.no_write:
         return
-    lines = [
-        f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}",
-        "",
-        f"Command: `.venv/bin/python benchmarks/data_speed.py --build-transitions {n}`",
-        "",
-        "| measurement | result | target |",
-        "|---|---:|---:|",
-        f"| online SAC, Hopper-v5, env steps/s (1 update per step, 1 process, 2 threads) | {sac_rate:.0f} | >= 250 |",
-    ]
-    for env, seconds in builds.items():
-        per_million = seconds * 1_000_000 / n
-        lines.append(f"| `orad data build {env}-random`, {n:,} transitions | {seconds:.0f} s "
-                     f"({per_million / 60:.1f} min per 1M) | <= 5 min per 1M |")
-    write_section(ROOT / "docs" / "BENCHMARKS.md", "data-speed", "Online SAC and dataset building", "\n".join(lines))
+    header = [f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}", ""]
+    table = ["| measurement | result | target |", "|---|---:|---:|"]
+    if sac_rate is not None:
+        lines = header + ["Command: `.venv/bin/python benchmarks/data_speed.py --only sac`", ""] + table + [
+            f"| online SAC, Hopper-v5, env steps/s (1 update per step, 1 process, 2 threads) | {sac_rate:.0f} | >= 250 |",
+            "", f"So 1M steps (one zoo run, `orad zoo train ENV`) take about {1e6 / sac_rate / 3600:.1f} h here."]
+        write_section(ROOT / "docs" / "BENCHMARKS.md", "sac-speed", "Online SAC", "\n".join(lines))
+    if builds is not None:
+        lines = header + [f"Command: `.venv/bin/python benchmarks/data_speed.py --only build --build-transitions {n}`",
+                          ""] + table
+        for env, seconds in builds.items():
+            per_million = seconds * 1_000_000 / n
+            lines.append(f"| `orad data build {env}-random`, {n:,} transitions | {seconds:.0f} s "
+                         f"({per_million / 60:.1f} min per 1M) | <= 5 min per 1M |")
+        write_section(ROOT / "docs" / "BENCHMARKS.md", "build-speed", "Dataset building", "\n".join(lines))
 
 
 if __name__ == "__main__":

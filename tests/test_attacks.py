@@ -158,6 +158,19 @@ def test_attack_cli_table_json_and_bad_input(trained_run, capsys):
     assert "no such run directory" in capsys.readouterr().err
 
 
+def test_gaussian_kl_reduces_to_the_weighted_squared_distance_for_a_fixed_std():
+    from orad.attacks import gaussian_kl, squared_action_distance
+
+    log_std = jnp.log(jnp.array([0.5, 2.0]))
+    mean_fn = lambda p, s: jnp.tanh(s[:, :ACT] * 3.0)  # noqa: E731
+    kl = gaussian_kl(lambda p, s: (mean_fn(p, s), jnp.broadcast_to(log_std, (s.shape[0], ACT))))
+    sigma_inv = jnp.diag(jnp.exp(-2 * log_std))
+    obs = jax.random.normal(jax.random.key(0), (5, OBS))
+    perturbed = obs + 0.05
+    expected = 0.5 * squared_action_distance(sigma_inv)(mean_fn, None, obs, perturbed)
+    np.testing.assert_allclose(kl(None, obs, perturbed), expected, rtol=1e-5)
+
+
 def test_attack_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         AttackConfig().eps = 1.0

@@ -20,6 +20,7 @@ _EXPORTS = {
     "load_dataset": "orad.data.registry",
     "Dataset": "orad.data.dataset",
     "OradError": "orad.errors",
+    "AttackConfig": "orad.attacks",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -17,7 +17,10 @@ the ball (and range) after every step. Paper defaults: eps 0.05, 5 steps, step 0
 
 An attack is a pure function `attack(params, obs, key) -> perturbed obs` on a batch (B, obs_dim), built from
 an `AttackModel` (the networks' apply functions), so it works for any algorithm that supplies them, and can be
-vmapped over seeds (params with a leading axis) and jitted.
+vmapped over seeds (params with a leading axis) and jitted. Algorithms whose actor is a Gaussian supply
+`action_divergence=gaussian_kl(...)`. BCQ selects actions by a sampled argmax, which has no gradient; its
+attacks differentiate the surrogate pi~(s) = a0 + xi(s, a0), a0 = decoder(s, z = 0) (the VAE's mean action
+perturbed once), the deterministic action BCQ's candidates scatter around.
 """
 
 from __future__ import annotations
@@ -96,6 +99,22 @@ def squared_action_distance(sigma_inv: jnp.ndarray | None = None):
         diff = actor(params, perturbed) - jax.lax.stop_gradient(actor(params, obs))
         weighted = diff if sigma_inv is None else diff @ sigma_inv
         return (weighted * diff).sum(-1)
+
+    return divergence
+
+
+def gaussian_kl(distribution: Callable[[Any, jnp.ndarray], tuple[jnp.ndarray, jnp.ndarray]]):
+    """MAD's divergence for Gaussian actors: KL(pi(.|s) || pi(.|s~)) of diagonal Gaussians.
+
+    `distribution(params, obs) -> (mean, log_std)`. (For tanh-squashed Gaussians the KL of the pre-tanh
+    Gaussians is used: tanh is a bijection, so the KL is the same.) With a state-independent std this reduces
+    to 0.5 * (pi(s) - pi(s~))^T Sigma^-1 (pi(s) - pi(s~)), the paper's deterministic form.
+    """
+    def divergence(params, obs, perturbed):
+        mean, log_std = jax.tree.map(jax.lax.stop_gradient, distribution(params, obs))
+        mean_p, log_std_p = distribution(params, perturbed)
+        var, var_p = jnp.exp(2 * log_std), jnp.exp(2 * log_std_p)
+        return (log_std_p - log_std + (var + (mean - mean_p) ** 2) / (2 * var_p) - 0.5).sum(-1)
 
     return divergence
 

@@ -1,0 +1,73 @@
+"""Attacked evaluation time against clean evaluation, and the robust critic's fitting time.
+
+    .venv/bin/python benchmarks/attack_speed.py
+
+10 episodes x 1000 steps (Hopper-v5; a TD3+BC policy trained on hopper-standin balances for the full 1000
+steps, so every episode has the same length), one seed, PGD 5 steps, eps 0.05. Target: every attack at most
+2x the clean evaluation time. The robust critic's examination (10k transitions) and fit (20k TD steps, the
+defaults) are timed separately: they happen once per policy and are cached.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import write_section  # noqa: E402
+from td3bc_speed import cpu_name  # noqa: E402
+
+
+def main() -> None:
+    import orad
+    from orad.robust_critic import RobustCriticConfig, collect, fit, robust_q
+
+    run = ROOT / "runs" / "bench" / "attack-policy"
+    orad.train(orad.TrainConfig(dataset="hopper-standin", steps=4000, seeds=(0,)), run, progress=False,
+               log=lambda _: None)
+    policy = orad.load_policy(run)
+    config = RobustCriticConfig()
+    started = time.perf_counter()
+    buffers = collect(policy, config, seed=0)
+    collect_s = time.perf_counter() - started
+    started = time.perf_counter()
+    params, _, relative = fit(policy, buffers, config, seed=0)
+    fit_s = time.perf_counter() - started
+    robust = (robust_q(config), params)
+
+    times, lengths = {}, {}
+    for attack in ("clean", "random", "random_uniform", "critic", "robust_critic", "actor"):
+        orad.evaluate(policy, episodes=10, attack=attack, robust_critic=robust, max_steps=20)  # compile
+        started = time.perf_counter()
+        result = orad.evaluate(policy, episodes=10, attack=attack, robust_critic=robust)
+        times[attack] = time.perf_counter() - started
+        lengths[attack] = float(result.lengths.mean())
+    print(json.dumps({"times": times, "lengths": lengths, "collect_s": collect_s, "fit_s": fit_s}, indent=2))
+    lines = [
+        f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}",
+        "",
+        "Command: `.venv/bin/python benchmarks/attack_speed.py` (10 episodes x up to 1000 steps, 1 seed, "
+        "eps 0.05, PGD 5 steps of 0.01, compile excluded)",
+        "",
+        "| evaluation | seconds | mean episode length | vs clean | target |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for attack, seconds in times.items():
+        lines.append(f"| {attack} | {seconds:.2f} | {lengths[attack]:.0f} | {seconds / times['clean']:.2f}x | "
+                     f"{'-' if attack == 'clean' else '<= 2x'} |")
+    lines += [
+        "",
+        f"Robust critic Q_R, once per policy (cached): examination {config.transitions} transitions "
+        f"{collect_s:.1f} s, fit {config.fit_steps} TD steps with the action-smoothness PGD {fit_s:.1f} s "
+        f"(relative TD error {relative[0, 0]:.3g} -> {relative[0, -1]:.3g}).",
+    ]
+    write_section(ROOT / "docs" / "BENCHMARKS.md", "attack-speed", "Attacked evaluation", "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
