@@ -14,10 +14,12 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[test]'
 	touch $(STAMP)
 
-# The main job on the embedded default dataset: train TD3+BC (2 seeds), evaluate, print a result table.
+# The main job on the embedded default dataset: train TD3+BC (2 seeds), evaluate it clean, then under the
+# random, critic and actor attacks at two radii; each step prints a result table.
 demo: $(STAMP)
 	$(BIN)/orad train --dataset hopper-standin --steps 10000 --seeds 0,1 --out runs/demo
 	$(BIN)/orad eval runs/demo --episodes 10
+	$(BIN)/orad attack runs/demo --attacks clean,random,critic,actor --eps 0.05,0.2 --step-size 0.04 --episodes 5
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

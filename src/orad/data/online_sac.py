@@ -214,8 +214,7 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print, warm_s
             if step < config.warmup_steps:
                 action = rng.uniform(-1.0, 1.0, spec.act_dim).astype(np.float32)
             else:
-                mean, log_std = (np.asarray(x) for x in gaussian(state.actor, jnp.asarray(obs, jnp.float32)))
-                action = np.tanh(mean + np.exp(log_std) * rng.standard_normal(spec.act_dim)).astype(np.float32)
+                action = _behaviour_action(gaussian, state.actor, obs, rng)
             next_obs, reward, terminated, truncated, _ = env.step(action)
             buffer.add(obs, action, reward, next_obs, float(terminated))
             episode_return += reward
@@ -251,12 +250,17 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print, warm_s
     return out
 
 
+def _behaviour_action(gaussian, actor_params, obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """a = tanh(mean + std * noise), the noise drawn from the (checkpointed) numpy RNG."""
+    mean, log_std = (np.asarray(x) for x in gaussian(actor_params, jnp.asarray(obs, jnp.float32)))
+    return np.tanh(mean + np.exp(log_std) * rng.standard_normal(mean.shape)).astype(np.float32)
+
+
 def _refill(buffer: ReplayBuffer, env, state, config: OnlineSACConfig, spec: EnvSpec, rng, steps: int, seed: int):
     gaussian = jax.jit(lambda p, o: sac.gaussian_params(config.sac, p, o))
     obs, _ = env.reset(seed=seed)
     for i in range(steps):
-        mean, log_std = (np.asarray(x) for x in gaussian(state.actor, jnp.asarray(obs, jnp.float32)))
-        action = np.tanh(mean + np.exp(log_std) * rng.standard_normal(spec.act_dim)).astype(np.float32)
+        action = _behaviour_action(gaussian, state.actor, obs, rng)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         buffer.add(obs, action, reward, next_obs, float(terminated))
         obs = next_obs
