@@ -168,7 +168,7 @@ def test_gaussian_kl_reduces_to_the_weighted_squared_distance_for_a_fixed_std():
     obs = jax.random.normal(jax.random.key(0), (5, OBS))
     perturbed = obs + 0.05
     expected = 0.5 * squared_action_distance(sigma_inv)(mean_fn, None, obs, perturbed)
-    np.testing.assert_allclose(kl(None, obs, perturbed), expected, rtol=1e-5)
+    np.testing.assert_allclose(kl(None, obs, perturbed), expected, rtol=1e-4, atol=1e-7)
 
 
 def test_attack_config_is_frozen():

@@ -32,7 +32,8 @@ from orad.policy import Policy
 @dataclass(frozen=True)
 class RobustCriticConfig:
     transitions: int = option(10_000, "examination budget: test-environment transitions per seed (paper: 10k)")
-    episodes: int = option(10, "parallel examination episodes per seed (each runs back to back)")
+    episodes: int = option(10, "parallel examination slots per seed, each at most one episode-length of steps "
+                           "(an episode that ends early is followed by a new one in its slot)")
     exploration_noise: float = option(0.1, "std of Gaussian action noise while examining (authors' code)")
     fit_steps: int = option(20_000, "TD steps fitting Q_R (authors' code: 150k)")
     batch_size: int = option(256, "mini-batch size of the fit")
@@ -48,10 +49,10 @@ class RobustCriticConfig:
         for name in ("transitions", "episodes", "fit_steps", "batch_size"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"robust critic: {name} must be positive (got {getattr(self, name)})")
-        if self.transitions > self.episodes * max_episode_steps * 100:
+        if self.transitions > self.episodes * max_episode_steps:
             raise ConfigError(
-                f"robust critic: a buffer of {self.transitions} transitions needs more than the 100 episodes per "
-                f"examination slot allow ({self.episodes} slots x {max_episode_steps} steps x 100); raise --rc-episodes"
+                f"robust critic: a buffer of {self.transitions} transitions is more than {self.episodes} examination "
+                f"episodes of at most {max_episode_steps} steps allow; raise --rc-episodes or lower --rc-transitions"
             )
         return self
 
