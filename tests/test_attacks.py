@@ -174,3 +174,21 @@ def test_gaussian_kl_reduces_to_the_weighted_squared_distance_for_a_fixed_std():
 def test_attack_config_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         AttackConfig().eps = 1.0
+
+
+@pytest.mark.slow
+def test_robust_critic_is_fitted_once_then_read_from_the_cache(trained_run):
+    from orad.robust_critic import cache_file, robust_critic_params
+
+    policy = orad.load_policy(trained_run)
+    config = RobustCriticConfig(transitions=400, episodes=2, fit_steps=100)
+    messages = []
+    first, info = robust_critic_params(policy, trained_run, config, log=messages.append)
+    assert len(messages) == 1 and cache_file(trained_run, config, 0).is_file()
+    second, _ = robust_critic_params(policy, trained_run, config, log=messages.append)
+    assert len(messages) == 1  # no second examination or fit
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    other = dataclasses.replace(config, smoothing=0.5)
+    assert cache_file(trained_run, other, 0) != cache_file(trained_run, config, 0)  # settings are part of the key
+    assert len(info["relative_td_error_per_chunk"][0]) == 10
