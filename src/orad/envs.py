@@ -69,8 +69,30 @@ def guess_env_from_text(text: str) -> EnvSpec | None:
     return None
 
 
+_warnings_filtered = False
+
+
+def _filter_mujoco_warnings() -> None:
+    """HalfCheetah-v5's XML uses an attribute MuJoCo 4 deprecates; MuJoCo prints that once per environment
+    built (32 times per dataset build). Known deprecation notes are dropped; every other warning is shown."""
+    global _warnings_filtered
+    if _warnings_filtered:
+        return
+    _warnings_filtered = True
+    import sys
+
+    import mujoco
+
+    def handler(message: str) -> None:
+        if "settotalmass" not in message:
+            print(f"MuJoCo warning: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(handler)
+
+
 def make_env(spec: EnvSpec, **kwargs):
     """A gymnasium v5 environment for the task (imported lazily: gymnasium + mujoco are slow to import)."""
     import gymnasium as gym
 
+    _filter_mujoco_warnings()
     return gym.make(spec.gym_id, **kwargs)
