@@ -2,9 +2,9 @@
 
     .venv/bin/python benchmarks/attack_speed.py
 
-10 episodes x 1000 steps (Hopper-v5; a TD3+BC policy trained on hopper-standin balances for the full 1000
-steps, so every episode has the same length), one seed, PGD 5 steps, eps 0.05. Target: every attack at most
-2x the clean evaluation time. The robust critic's examination (10k transitions) and fit (20k TD steps, the
+10 episodes x up to 1000 steps (Hopper-v5, a TD3+BC policy trained 10k steps on hopper-standin, one seed),
+PGD 5 steps, eps 0.05. Target: every attack at most 2x the clean evaluation time. Attacks change how long
+episodes last, so the ratio is taken per batched environment step (all 10 episodes step together). The robust critic's examination (10k transitions) and fit (20k TD steps, the
 defaults) are timed separately: they happen once per policy and are cached.
 """
 
@@ -28,7 +28,7 @@ def main() -> None:
     from orad.robust_critic import RobustCriticConfig, collect, fit, robust_q
 
     run = ROOT / "runs" / "bench" / "attack-policy"
-    orad.train(orad.TrainConfig(dataset="hopper-standin", steps=4000, seeds=(0,)), run, progress=False,
+    orad.train(orad.TrainConfig(dataset="hopper-standin", steps=10_000, seeds=(0,)), run, progress=False,
                log=lambda _: None)
     policy = orad.load_policy(run)
     config = RobustCriticConfig()
@@ -40,13 +40,14 @@ def main() -> None:
     fit_s = time.perf_counter() - started
     robust = (robust_q(config), params)
 
-    times, lengths = {}, {}
+    times, lengths, steps = {}, {}, {}
     for attack in ("clean", "random", "random_uniform", "critic", "robust_critic", "actor"):
         orad.evaluate(policy, episodes=10, attack=attack, robust_critic=robust, max_steps=20)  # compile
         started = time.perf_counter()
         result = orad.evaluate(policy, episodes=10, attack=attack, robust_critic=robust)
         times[attack] = time.perf_counter() - started
         lengths[attack] = float(result.lengths.mean())
+        steps[attack] = int(result.lengths.max())  # batched steps: the loop runs until the longest episode ends
     print(json.dumps({"times": times, "lengths": lengths, "collect_s": collect_s, "fit_s": fit_s}, indent=2))
     lines = [
         f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}",
@@ -54,12 +55,13 @@ def main() -> None:
         "Command: `.venv/bin/python benchmarks/attack_speed.py` (10 episodes x up to 1000 steps, 1 seed, "
         "eps 0.05, PGD 5 steps of 0.01, compile excluded)",
         "",
-        "| evaluation | seconds | mean episode length | vs clean | target |",
-        "|---|---:|---:|---:|---:|",
+        "| evaluation | seconds | mean episode length | ms per batched step | vs clean (per step) | target |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
+    per_step = {a: 1000 * times[a] / steps[a] for a in times}
     for attack, seconds in times.items():
-        lines.append(f"| {attack} | {seconds:.2f} | {lengths[attack]:.0f} | {seconds / times['clean']:.2f}x | "
-                     f"{'-' if attack == 'clean' else '<= 2x'} |")
+        lines.append(f"| {attack} | {seconds:.2f} | {lengths[attack]:.0f} | {per_step[attack]:.2f} | "
+                     f"{per_step[attack] / per_step['clean']:.2f}x | {'-' if attack == 'clean' else '<= 2x'} |")
     lines += [
         "",
         f"Robust critic Q_R, once per policy (cached): examination {config.transitions} transitions "

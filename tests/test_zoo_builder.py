@@ -221,3 +221,17 @@ def test_a_committable_bundle_warm_starts_a_long_run(sac_run, tmp_path):
     steps = [json.loads(line)["step"] for line in (out / "snapshots.jsonl").read_text().splitlines()]
     assert steps == [2000, 4000]  # the bundle's path snapshot, then the new one
     assert (out / "snapshots" / "step_00002000.msgpack").is_file() and (out / "done").is_file()
+
+
+def test_replay_buffer_device_mirror_matches_the_host_ring_through_wraparound():
+    from orad.data.online_sac import ReplayBuffer
+
+    buffer = ReplayBuffer(10, 2, 1)
+    rng = np.random.default_rng(0)
+    for added in (3, 4, 6, 12, 1, 9):  # partial syncs, a wrap-around, more than the capacity at once
+        for _ in range(added):
+            buffer.add(rng.normal(size=2), rng.normal(size=1), rng.normal(), rng.normal(size=2), 0.0)
+        device = buffer.device_view()
+        for key, host in buffer.arrays.items():
+            np.testing.assert_array_equal(np.asarray(getattr(device, key)), host, err_msg=f"{key} after {added}")
+    assert buffer.size == 10

@@ -16,6 +16,7 @@ interrupted episode is not continued: a new one starts (the environment's intern
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from dataclasses import dataclass
@@ -59,11 +60,22 @@ class OnlineSACConfig:
         return spec
 
 
+@functools.partial(jax.jit, donate_argnums=0)
+def _write_rows(device: replay.Transition, rows: replay.Transition, start) -> replay.Transition:
+    return jax.tree.map(lambda d, r: jax.lax.dynamic_update_slice_in_dim(d, r, start, axis=0), device, rows)
+
+
 class ReplayBuffer:
-    """A ring buffer in host memory; `device_view` hands the filled part to jitted code."""
+    """A ring buffer in host memory, mirrored on the device.
+
+    `device_view` returns all `capacity` rows with one fixed shape (so the compiled update is built once) and
+    uploads only the rows added since the last call (in place: the old device buffer is donated).
+    """
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int):
         self.capacity, self.size, self.cursor = capacity, 0, 0
+        self._device: replay.Transition | None = None
+        self._unsynced = 0  # rows added since the device copy was last updated
         self.arrays = {
             "obs": np.zeros((capacity, obs_dim), np.float32),
             "action": np.zeros((capacity, act_dim), np.float32),
@@ -78,10 +90,22 @@ class ReplayBuffer:
             self.arrays[key][i] = value
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        self._unsynced += 1
 
     def device_view(self) -> replay.Transition:
-        """All `capacity` rows (fixed shape: one compilation); only the first `size` are ever sampled."""
-        return replay.Transition(**{k: jnp.asarray(v) for k, v in self.arrays.items()})
+        """All `capacity` rows (fixed shape); only the first `size` are ever sampled."""
+        if self._device is None or self._unsynced >= self.capacity:
+            self._device = replay.Transition(**{k: jnp.asarray(v) for k, v in self.arrays.items()})
+        elif self._unsynced:
+            start = (self.cursor - self._unsynced) % self.capacity
+            pieces = [(start, min(self._unsynced, self.capacity - start))]  # up to the end of the ring ...
+            if pieces[0][1] < self._unsynced:
+                pieces.append((0, self._unsynced - pieces[0][1]))  # ... and the part that wrapped around
+            for first, count in pieces:
+                rows = replay.Transition(**{k: v[first:first + count] for k, v in self.arrays.items()})
+                self._device = _write_rows(self._device, rows, first)
+        self._unsynced = 0
+        return self._device
 
     def save(self, path: Path) -> None:
         with fileio.atomic_path(path) as tmp:
@@ -93,6 +117,7 @@ class ReplayBuffer:
             self.size, self.cursor = int(f["size"]), int(f["cursor"])
             for key in self.arrays:
                 self.arrays[key][: self.size] = f[key]
+        self._device, self._unsynced = None, 0
 
 
 def _update_loop(config: sac.SACConfig):
