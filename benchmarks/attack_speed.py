@@ -27,7 +27,7 @@ def main() -> None:
     import orad
     from orad.robust_critic import RobustCriticConfig, collect, fit, robust_q
 
-    run = ROOT / "runs" / "bench" / "attack-policy"
+    run = ROOT / "runs" / "bench" / "attack-policy-10k"
     orad.train(orad.TrainConfig(dataset="hopper-standin", steps=10_000, seeds=(0,)), run, progress=False,
                log=lambda _: None)
     policy = orad.load_policy(run)
