@@ -31,14 +31,22 @@ on a finished one it reports the result without training again.
 """
 
 
-def _parse_int_tuple(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one integer")
-    return values
+def _comma_separated(kind: type, noun: str):
+    """An argparse type for '1,2,3'-style lists of `kind`."""
+    def parse(text: str) -> tuple:
+        try:
+            values = tuple(kind(x) for x in text.split(",") if x.strip())
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {noun}s, got {text!r}") from None
+        if not values:
+            raise argparse.ArgumentTypeError(f"expected at least one {noun}")
+        return values
+
+    return parse
+
+
+_parse_int_tuple = _comma_separated(int, "integer")
+_parse_floats = _comma_separated(float, "number")
 
 
 def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
@@ -266,16 +274,6 @@ def cmd_eval(args) -> int:
         print(f"{'all':>6} {summary['return_mean']:>10.1f} {summary['normalized_mean']:>11.1f}"
               f"   (normalized against {args.ref} references: 0 random, 100 expert)")
     return 0
-
-
-def _parse_floats(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
-    return values
 
 
 def cmd_attack(args) -> int:
