@@ -25,3 +25,8 @@ def field_help(cls: type, name: str) -> str:
 def field_types(cls: type) -> dict[str, Any]:
     """Resolved type hints of a dataclass (the module uses `from __future__ import annotations`)."""
     return typing.get_type_hints(cls)
+
+
+def config_from_json(cls: type, values: dict):
+    """Rebuild a config dataclass from its JSON form (JSON has lists where configs hold tuples)."""
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})

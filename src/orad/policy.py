@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orad.options import config_from_json
 from orad import checkpoint, jaxsetup
 from orad.algos import Algorithm, get_algorithm
 from orad.envs import EnvSpec, get_env
@@ -91,9 +92,7 @@ def load_policy(run_dir: str | os.PathLike) -> Policy:
     try:
         algo = get_algorithm(meta["algo"])
         env = get_env(meta["env"])
-        algo_config = algo.config_cls(**{
-            k: tuple(v) if isinstance(v, list) else v for k, v in meta["algo_config"].items()
-        })
+        algo_config = config_from_json(algo.config_cls, meta["algo_config"])
         seeds = tuple(int(s) for s in meta["seeds"])
     except (KeyError, TypeError) as err:
         raise RunDirError(f"{run.policy_file}: incomplete policy metadata ({err})") from None

@@ -26,11 +26,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+
 from orad import checkpoint, fileio, jaxsetup, replay
 from orad.algos import sac
 from orad.envs import EnvSpec, get_env, make_env
 from orad.errors import ConfigError
-from orad.options import option
+from orad.options import config_from_json, option
 
 
 @dataclass(frozen=True)
@@ -162,7 +163,7 @@ def export_bundle(run_dir: str | Path, dest: str | Path, snapshot_stride: int = 
     run_dir, dest = Path(run_dir), Path(dest)
     config = json.loads((run_dir / "config.json").read_text())
     spec = get_env(config["env"])
-    sac_config = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["sac"].items()})
+    sac_config = config_from_json(sac.SACConfig, config["sac"])
     template = sac.init(sac_config, jax.random.key(0), spec.obs_dim, spec.act_dim)
     state, meta = checkpoint.load(run_dir / "sac_state.msgpack", template)
     step = int(meta["step"])

@@ -19,6 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from orad.options import config_from_json
 from orad.errors import DatasetError
 
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -91,8 +92,7 @@ def load_zoo_policy(env: str, entry: dict, name: str) -> ZooPolicy:
     from orad.algos import sac
 
     spec_manifest = env_manifest(env)
-    config = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v
-                              for k, v in spec_manifest["sac_config"].items()})
+    config = config_from_json(sac.SACConfig, spec_manifest["sac_config"])
     path = verified_file(entry)
     from orad.envs import get_env
 

@@ -21,6 +21,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from orad.options import config_from_json
 from orad import checkpoint, fileio, zoo
 from orad.algos import sac
 from orad.data.online_sac import snapshot_params
@@ -61,7 +62,7 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         raise DatasetError(f"{run_dir}: needs at least 2 snapshots to export (has {len(snapshots)})")
     env = get_env(config["env"]).name
     spec = get_env(env)
-    sac_config = sac.SACConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in config["sac"].items()})
+    sac_config = config_from_json(sac.SACConfig, config["sac"])
     template = jax.tree.map(lambda p: np.asarray(p, np.float16),
                             sac.init(sac_config, jax.random.key(config["seed"]), spec.obs_dim, spec.act_dim).actor)
 
