@@ -44,7 +44,7 @@ def test_critic_loss_matches_the_td3_target(done):
     state = state.replace(actor_target=td3bc.init(config, jax.random.key(1), OBS, ACT).actor)
     batch = _data(8, done=done)
     target = td3bc.td_targets(config, state, batch, jax.random.key(2))
-    _, loss, _ = td3bc._critic_step(config, state, batch, target)
+    _, loss, _, _ = td3bc._critic_step(config, state, batch, target)
     next_a = jnp.clip(_pi(state.actor_target, batch.next_obs), -1, 1)
     expected_target = batch.reward + 0.99 * (1 - done) * _q(state.critic_target, batch.next_obs, next_a).min(axis=0)
     np.testing.assert_allclose(target, expected_target, rtol=1e-5, atol=1e-6)
@@ -67,7 +67,7 @@ def test_target_policy_noise_is_clipped():
 def test_actor_loss_is_normalized_q_plus_behaviour_cloning():
     state = td3bc.init(CONFIG, jax.random.key(0), OBS, ACT)
     batch = _data(8)
-    _, loss, bc, lmbda = td3bc._actor_step(CONFIG, state, batch)
+    _, loss, bc, lmbda, _ = td3bc._actor_step(CONFIG, state, batch)
     pi = _pi(state.actor, batch.obs)
     q1 = _q(state.critic, batch.obs, pi)[0]
     expected_lambda = 2.5 / jnp.abs(q1).mean()
@@ -83,7 +83,7 @@ def test_one_update_is_two_critic_steps_then_polyak_targets():
     expected = jax.tree.map(lambda c, t: 0.005 * c + 0.995 * t, new.critic, state.critic_target)
     for got, want in zip(jax.tree.leaves(new.critic_target), jax.tree.leaves(expected)):
         np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7)
-    assert set(metrics) == {"critic_loss", "actor_loss", "q_mean", "bc_term", "lambda"}
+    assert set(metrics) == {"critic_loss", "actor_loss", "q_mean", "bc_term", "lambda", "defense_penalty"}
 
 
 def test_updates_reduce_the_critic_loss_on_a_fixed_problem():

@@ -25,6 +25,9 @@ examples:
   orad train --dataset hopper-standin --steps 10000 --seed 0 --out runs/demo
   orad train --dataset ~/d4rl/walker2d_medium_replay-v2.hdf5 --seeds 0,1,2,3,4 --out runs/wmr
   orad train --dataset mujoco/hopper/expert-v0 --steps 500000 --out runs/hopper-expert   # local Minari
+  orad train --algo cql --dataset walker2d-medium-replay --out runs/cql-wmr
+  orad train --algo td3bc --defense actor --lam 1 --dataset hopper-expert --out runs/td3bc-actor-def
+  orad train --algo bcq --defense critic --defense-attack random --lam 0.5 --dataset hopper-expert --out runs/b
 
 Running the same command again on an unfinished --out resumes from its last checkpoint (and says so);
 on a finished one it reports the result without training again.
@@ -49,27 +52,69 @@ _parse_int_tuple = _comma_separated(int, "integer")
 _parse_floats = _comma_separated(float, "number")
 
 
-def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = ()) -> None:
-    """One --option per dataclass field, typed, with the field's help text and default."""
+def _converter(kind, default):
+    """(argparse type, shown default) for a config field's type, or None for types the CLI does not set."""
+    if typing.get_origin(kind) is tuple:
+        return _parse_int_tuple, ",".join(str(v) for v in default)
+    if kind in (int, float, str):
+        return kind, default
+    return None
+
+
+def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
+                           flags: dict[str, str] | None = None, dest_prefix: str = "") -> None:
+    """One --option per dataclass field, typed, with the field's help text and default. `flags` renames
+    options (field -> flag); `dest_prefix` keeps fields of different configs apart in the namespace."""
     types = field_types(cls)
     for field in dataclasses.fields(cls):
         if field.name in skip:
             continue
-        kind = types[field.name]
-        flag = "--" + field.name.replace("_", "-")
-        origin = typing.get_origin(kind)
-        if origin is tuple:
-            converter, shown = _parse_int_tuple, ",".join(str(v) for v in field.default)
-        elif kind in (int, float, str):
-            converter, shown = kind, field.default
-        else:
+        converted = _converter(types[field.name], field.default)
+        if converted is None:
             continue
-        parser.add_argument(flag, dest=field.name, type=converter, default=None, metavar=field.name.upper(),
-                            help=f"{field.metadata.get('help', '')} (default: {shown})")
+        converter, shown = converted
+        flag = (flags or {}).get(field.name, "--" + field.name.replace("_", "-"))
+        parser.add_argument(flag, dest=dest_prefix + field.name, type=converter, default=None,
+                            metavar=field.name.upper(), help=f"{field.metadata.get('help', '')} (default: {shown})")
 
 
-def _config_from_args(cls: type, args: argparse.Namespace, **overrides):
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
+def _add_algorithm_options(parser: argparse.ArgumentParser) -> None:
+    """The hyperparameters of every algorithm, one flag per name; the help says which algorithms use it."""
+    from orad.algos import ALGORITHMS
+
+    seen: dict[str, list] = {}
+    for algo in ALGORITHMS.values():
+        types = field_types(algo.config_cls)
+        for field in dataclasses.fields(algo.config_cls):
+            if _converter(types[field.name], field.default) is not None:
+                seen.setdefault(field.name, []).append((algo, field, types[field.name]))
+    group = parser.add_argument_group("algorithm hyperparameters (each applies to the algorithms named)")
+    for name, uses in seen.items():
+        converter, _ = _converter(uses[0][2], uses[0][1].default)
+        shown = [(a.name, _converter(t, f.default)[1]) for a, f, t in uses]
+        names = "/".join(a for a, _ in shown)
+        defaults = f"{names}; default {shown[0][1]}" if len({v for _, v in shown}) == 1 else \
+            ", ".join(f"{a} {v}" for a, v in shown)
+        group.add_argument("--" + name.replace("_", "-"), dest="algo_" + name, type=converter, default=None,
+                           metavar=name.upper(), help=f"{uses[0][1].metadata.get('help', '')} ({defaults})")
+
+
+def _algorithm_config_from_args(algo, args: argparse.Namespace):
+    """The chosen algorithm's config from the flags given; a flag of another algorithm is an error."""
+    from orad.errors import ConfigError
+
+    own = {f.name for f in dataclasses.fields(algo.config_cls)}
+    given = {k[len("algo_"):]: v for k, v in vars(args).items() if k.startswith("algo_") and v is not None}
+    foreign = sorted(set(given) - own)
+    if foreign:
+        raise ConfigError(f"{', '.join('--' + f.replace('_', '-') for f in foreign)} not an option of "
+                          f"{algo.name} (--algo {algo.name}); see `orad train --help`")
+    return algo.config_cls(**given)
+
+
+def _config_from_args(cls: type, args: argparse.Namespace, dest_prefix: str = "", **overrides):
+    values = {f.name: getattr(args, dest_prefix + f.name) for f in dataclasses.fields(cls)
+              if getattr(args, dest_prefix + f.name, None) is not None}
     return cls(**{**values, **overrides})
 
 
@@ -231,27 +276,33 @@ def cmd_zoo_list(args) -> int:
 
 def cmd_train(args) -> int:
     from orad.algos import get_algorithm
+    from orad.defenses import DefenseConfig
     from orad.training import TrainConfig, train
 
     algo = get_algorithm(args.algo or "td3bc")
-    algo_config = _config_from_args(algo.config_cls, args)
+    algo_config = _algorithm_config_from_args(algo, args)
+    defense = _config_from_args(DefenseConfig, args, dest_prefix="defense_")
     seeds = args.seeds if args.seeds is not None else ((args.seed,) if args.seed is not None else None)
-    overrides = {"algo_config": algo_config}
+    overrides = {"algo_config": algo_config, "defense": defense, "algo": algo.name}
     if seeds is not None:
         overrides["seeds"] = seeds
     config = _config_from_args(TrainConfig, args, **overrides)
     result = train(config, args.out, progress=not args.no_progress, log=_log(args))
-    summary = {"run_dir": str(result.run_dir), "steps": result.steps, "seeds": list(result.seeds),
-               "wall_clock_s": result.wall_clock_s, "updates_per_s": result.updates_per_s,
-               "resumed_from": result.resumed_from, "final_metrics": result.final_metrics}
+    summary = {"run_dir": str(result.run_dir), "algo": algo.name, "defense": dataclasses.asdict(defense),
+               "steps": result.steps, "seeds": list(result.seeds), "wall_clock_s": result.wall_clock_s,
+               "updates_per_s": result.updates_per_s, "resumed_from": result.resumed_from,
+               "final_metrics": result.final_metrics}
     if args.json:
         _print_json(summary)
     else:
-        print(f"run {result.run_dir}: {result.steps} steps x {len(result.seeds)} seed(s), "
+        title = algo.title + ("" if defense.kind == "none" else f" + {defense.kind} defense (lambda {defense.lam}, "
+                              f"training attack {defense.training_attack})")
+        print(f"run {result.run_dir}: {title}, {result.steps} steps x {len(result.seeds)} seed(s), "
               f"{result.wall_clock_s:.1f} s training, {result.updates_per_s:.0f} updates/s")
         for m in result.final_metrics:
-            print(f"  seed {m['seed']}: critic_loss {m['critic_loss']:.4g}  actor_loss {m['actor_loss']:.4g}  "
-                  f"q_mean {m['q_mean']:.4g}  bc_term {m['bc_term']:.4g}")
+            shown = [k for k in ("critic_loss", "actor_loss", "q_mean", "bc_term", "cql_gap", "vae_loss",
+                                 "defense_penalty") if k in m]
+            print(f"  seed {m['seed']}: " + "  ".join(f"{k} {m[k]:.4g}" for k in shown))
     return 0
 
 
@@ -334,7 +385,7 @@ def cmd_attack(args) -> int:
 # ---- parser -------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    from orad.algos.td3bc import TD3BCConfig
+    from orad.defenses import DefenseConfig
     from orad.training import TrainConfig
 
     parser = argparse.ArgumentParser(
@@ -428,12 +479,16 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG_TRAIN, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     train.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created; reused to resume)")
-    _add_dataclass_options(train, TrainConfig, skip=("seeds", "algo_config"))
+    _add_dataclass_options(train, TrainConfig, skip=("seeds", "algo_config", "defense"))
     train.add_argument("--seed", type=int, default=None, help="a single seed (default: 0)")
     train.add_argument("--seeds", type=_parse_int_tuple, default=None, metavar="S1,S2,...",
                        help="several seeds in one run, e.g. 0,1,2,3,4")
-    algo_options = train.add_argument_group("TD3+BC hyperparameters")
-    _add_dataclass_options(algo_options, TD3BCConfig)
+    defense_options = train.add_argument_group(
+        "defense (a regularizer on J(Q) or J(pi) fed by a training attack on the replay samples)")
+    _add_dataclass_options(defense_options, DefenseConfig, dest_prefix="defense_", flags={
+        "kind": "--defense", "attack": "--defense-attack", "lam": "--lam", "eps": "--defense-eps",
+        "steps": "--defense-steps", "step_size": "--defense-step-size", "actor_target": "--defense-actor-target"})
+    _add_algorithm_options(train)
     train.add_argument("--json", action="store_true", help="print the result as JSON")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--quiet", action="store_true", help="no log lines on stderr")

@@ -49,31 +49,38 @@ class Policy:
         """Q of one seed's critic (the one attacks target) on normalized observations."""
         return self.algo.q_value(self.algo_config, params, obs_norm, action)
 
-    def act_normalized(self, params, obs_norm):
-        """One seed's action on normalized observations (what attacks differentiate through)."""
-        return self.algo.act(self.algo_config, params, obs_norm)
+    def attack_actor(self, params, obs_norm):
+        """One seed's differentiable action on normalized observations (what attacks differentiate through)."""
+        return self.algo.attack_actor(self.algo_config, params, obs_norm)
+
+    def act_normalized(self, params, obs_norm, key):
+        """One seed's action on normalized observations, as the policy acts (BCQ samples: hence the key)."""
+        return self.algo.act(self.algo_config, params, obs_norm, key)
 
     def normalize(self, obs):
         return (obs - self.obs_mean) / self.obs_std
 
     @functools.cached_property
     def _act_all(self):
-        def act_all(params, obs):  # params (S, ...), obs (S, B, obs_dim)
+        def act_all(params, obs, key):  # params (S, ...), obs (S, B, obs_dim)
             obs = (obs - self.obs_mean) / self.obs_std
-            return jax.vmap(lambda p, o: self.algo.act(self.algo_config, p, o))(params, obs)
+            keys = jax.random.split(key, obs.shape[0])
+            return jax.vmap(lambda p, o, k: self.algo.act(self.algo_config, p, o, k))(params, obs, keys)
 
         return jax.jit(act_all)
 
-    def act_all_seeds(self, obs: np.ndarray) -> np.ndarray:
-        """Actions of every seed's actor: raw obs (S, B, obs_dim) -> (S, B, act_dim)."""
-        return np.asarray(self._act_all(self.actor_params, jnp.asarray(obs, jnp.float32)))
+    def act_all_seeds(self, obs: np.ndarray, key: jax.Array | None = None) -> np.ndarray:
+        """Actions of every seed's actor: raw obs (S, B, obs_dim) -> (S, B, act_dim). `key` seeds the
+        sampling of stochastic selectors (BCQ); deterministic actors ignore it."""
+        key = jax.random.key(0) if key is None else key
+        return np.asarray(self._act_all(self.actor_params, jnp.asarray(obs, jnp.float32), key))
 
-    def act(self, obs: np.ndarray, seed_index: int = 0) -> np.ndarray:
+    def act(self, obs: np.ndarray, seed_index: int = 0, key: jax.Array | None = None) -> np.ndarray:
         """Action of one seed's actor for raw obs (obs_dim,) or (B, obs_dim)."""
         obs = np.asarray(obs, np.float32)
         batch = obs.reshape(1, -1, self.env.obs_dim)
         tiled = np.broadcast_to(batch, (len(self.seeds), *batch.shape[1:]))
-        return self.act_all_seeds(tiled)[seed_index].reshape(*obs.shape[:-1], -1)
+        return self.act_all_seeds(tiled, key)[seed_index].reshape(*obs.shape[:-1], -1)
 
     __call__ = act
 

@@ -155,8 +155,9 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
         def one_seed(st, ap, buf, ks):
             def body(carry, key):
                 params, target, opt = carry
-                batch = replay.sample(buf, key, config.batch_size)
-                next_q = q(target, batch.next_obs, policy.act_normalized(ap, batch.next_obs))
+                sample_key, act_key = jax.random.split(key)
+                batch = replay.sample(buf, sample_key, config.batch_size)
+                next_q = q(target, batch.next_obs, policy.act_normalized(ap, batch.next_obs, act_key))
                 y = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
 
                 def loss_fn(p):

@@ -23,6 +23,7 @@ import numpy as np
 from orad import __version__, checkpoint, fileio, jaxsetup, replay
 from orad.algos import Algorithm, get_algorithm
 from orad.data.dataset import Dataset
+from orad.defenses import NO_DEFENSE, Defense, DefenseConfig, make_defense
 from orad.data.registry import load_dataset
 from orad.envs import get_env
 from orad.errors import ConfigError, OradError
@@ -35,16 +36,21 @@ class TrainConfig:
     """One training run: which data, which algorithm, how long, which seeds."""
 
     dataset: str = option("hopper-standin", "dataset name (see `orad data list`) or a .hdf5/.npz/Minari path")
-    algo: str = option("td3bc", "offline RL algorithm")
+    algo: str = option("td3bc", "offline RL algorithm: td3bc, cql or bcq")
     env: str = option("", "environment (hopper, halfcheetah, walker2d); empty: taken from the dataset")
     steps: int = option(500_000, "gradient steps per seed (the paper trains 500k)")
     seeds: tuple[int, ...] = option((0,), "seeds, trained side by side as one vmapped program")
     checkpoint_every: int = option(10_000, "gradient steps between checkpoints (a kill loses at most this many)")
     log_every: int = option(1_000, "gradient steps per compiled call; one metrics line per seed each time")
     algo_config: Any = option(None, "the algorithm's hyperparameters (None: its defaults)")
+    defense: Any = option(None, "the defense, a DefenseConfig (None: no defense)")
 
     def resolved_algo_config(self, algo: Algorithm):
         return self.algo_config if self.algo_config is not None else algo.config_cls()
+
+    @property
+    def resolved_defense(self) -> DefenseConfig:
+        return self.defense if self.defense is not None else DefenseConfig()
 
 
 class DivergenceError(OradError):
@@ -64,6 +70,9 @@ class TrainResult:
 
 def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
     algo = get_algorithm(config.algo)
+    if not isinstance(config.resolved_defense, DefenseConfig):
+        raise ConfigError(f"defense is a {type(config.defense).__name__}; it must be a DefenseConfig")
+    config.resolved_defense.validate()
     if config.env:
         get_env(config.env)  # an unknown name fails here, before any data is loaded or built
     algo_config = config.resolved_algo_config(algo)
@@ -89,11 +98,15 @@ def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"--seeds has repeats ({seeds!r})")
     for field in dataclasses.fields(algo_config):
-        value = getattr(algo_config, field.name)
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and value < 0:
-            raise ConfigError(f"--{field.name.replace('_', '-')} must not be negative (got {value})")
-    if getattr(algo_config, "batch_size", 1) <= 0:
-        raise ConfigError("--batch-size must be positive")
+        value, flag = getattr(algo_config, field.name), "--" + field.name.replace("_", "-")
+        if isinstance(value, bool):
+            continue
+        if isinstance(value, int) and value < 1:  # counts and sizes: batch, samples, frequencies
+            raise ConfigError(f"{flag} must be a positive integer (got {value})")
+        if isinstance(value, float) and not (np.isfinite(value) and value >= 0):
+            raise ConfigError(f"{flag} must be a non-negative number (got {value})")
+        if isinstance(value, tuple) and (not value or any(not isinstance(v, int) or v < 1 for v in value)):
+            raise ConfigError(f"{flag} must be positive integers (got {','.join(map(str, value))})")
     return algo, algo_config
 
 
@@ -121,13 +134,13 @@ def init_state(algo: Algorithm, algo_config, seeds, obs_dim: int, act_dim: int):
     return jax.vmap(lambda k: algo.init(algo_config, k, obs_dim, act_dim))(keys)
 
 
-def make_train_chunk(algo: Algorithm, algo_config):
+def make_train_chunk(algo: Algorithm, algo_config, defense: Defense = NO_DEFENSE):
     """jit(vmap over seeds(scan of `n_updates` updates)) -> (state, per-seed metrics averaged over the chunk)."""
 
     def chunk(state, data, n_updates: int):
         def one_seed(seed_state):
             def body(s, _):
-                return algo.update(algo_config, s, data)
+                return algo.update(algo_config, s, data, defense)
 
             seed_state, metrics = jax.lax.scan(body, seed_state, None, length=n_updates)
             return seed_state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
@@ -151,8 +164,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
     obs_mean, obs_std = dataset.observation_stats()
     run = RunDir.at(out)
+    defense_config = config.resolved_defense
     identity = {
-        "train": {**_jsonable(config), "algo_config": _jsonable(algo_config)},
+        "train": {**_jsonable(config), "algo_config": _jsonable(algo_config), "defense": _jsonable(defense_config)},
         "env": env_spec.name,
         "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
     }
@@ -175,7 +189,11 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
             f"seeds {list(config.seeds)}, {config.steps} steps -> {run.path}")
 
     data = to_transitions(dataset, obs_mean, obs_std)
-    train_chunk = make_train_chunk(algo, algo_config)
+    # The training attack keeps s~ inside the data's observation range, as the evaluation attacks do.
+    lower = jnp.asarray((dataset.observations.min(axis=0) - obs_mean) / obs_std)
+    upper = jnp.asarray((dataset.observations.max(axis=0) - obs_mean) / obs_std)
+    defense = make_defense(defense_config, algo, algo_config, lower, upper)
+    train_chunk = make_train_chunk(algo, algo_config, defense)
     per_update = algo.steps_per_update(algo_config)
     last_metrics: list[dict] = []
 
@@ -209,7 +227,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
         raise
     bar.close()
 
-    save_policy(run, algo, algo_config, state, config.seeds, env_spec.name, dataset)
+    save_policy(run, algo, algo_config, state, config.seeds, env_spec.name, dataset, defense_config)
     result = {
         "steps": step,
         "seeds": list(config.seeds),
@@ -224,13 +242,15 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     return _result_from_json(run, result, resumed_from)
 
 
-def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, dataset: Dataset) -> None:
+def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, dataset: Dataset,
+                defense: DefenseConfig | None = None) -> None:
     """The trained actors and critics of all seeds with the data's observation statistics: the normalization
     the policy needs, and the observation range attacks may clip perturbed observations to."""
     obs_mean, obs_std = dataset.observation_stats()
     meta = {
         "algo": algo.name,
         "algo_config": _jsonable(algo_config),
+        "defense": _jsonable(defense or DefenseConfig()),
         "env": env,
         "seeds": list(seeds),
         "obs_mean": obs_mean.tolist(),

@@ -1,7 +1,12 @@
 """The registry of offline RL algorithms.
 
 An algorithm is a module of pure functions over its own state pytree; `Algorithm` names them so the training
-loop, checkpoints and evaluation can treat every algorithm alike. Adding one is a new module and a line here.
+loop, checkpoints, defenses, attacks and evaluation can treat every algorithm alike. Adding one is a new module
+and an entry here.
+
+Each `update` is one round of the paper's Algorithm 1: policy evaluation (critic steps, J(Q)) and policy
+improvement (actor step, J(pi)) on fresh mini-batches, with the `Defense` (defenses.py) added to the
+objective it regularizes. The training loop (training.py) scans it and vmaps it over seeds.
 """
 
 from __future__ import annotations
@@ -10,35 +15,36 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from orad.algos import td3bc
+from orad.algos import bcq, cql, td3bc
 from orad.errors import ConfigError
 
 
 @dataclass(frozen=True)
 class Algorithm:
     name: str
+    title: str
     config_cls: type
     init: Callable[..., Any]  # (config, key, obs_dim, act_dim) -> state
-    update: Callable[..., Any]  # (config, state, data: Transition) -> (state, metrics); pure, jittable
-    act: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action
-    actor_params: Callable[[Any], Any]  # state -> the parameters `act` needs
+    update: Callable[..., Any]  # (config, state, data: Transition, defense) -> (state, metrics); pure, jittable
+    act: Callable[..., Any]  # (config, actor_params, normalized_obs, key) -> action (how the policy acts)
+    attack_actor: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action; differentiable
+    actor_params: Callable[[Any], Any]  # state -> the parameters `act` and `attack_actor` need
     critic_params: Callable[[Any], Any]  # state -> the parameters `q_value` needs
     q_value: Callable[..., Any]  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks target
-    steps_per_update: Callable[[Any], int]  # gradient steps one `update` call performs
+    steps_per_update: Callable[[Any], int]  # gradient (critic) steps one `update` call performs
+
+
+def _register(module, name: str, title: str) -> Algorithm:
+    return Algorithm(name=name, title=title, config_cls=module.CONFIG, init=module.init, update=module.update,
+                     act=module.act, attack_actor=module.attack_actor, actor_params=module.actor_params,
+                     critic_params=module.critic_params, q_value=module.q_value,
+                     steps_per_update=module.steps_per_update)
 
 
 ALGORITHMS: dict[str, Algorithm] = {
-    "td3bc": Algorithm(
-        name="td3bc",
-        config_cls=td3bc.TD3BCConfig,
-        init=td3bc.init,
-        update=td3bc.update,
-        act=td3bc.act,
-        actor_params=lambda state: state.actor,
-        critic_params=lambda state: state.critic,
-        q_value=td3bc.q_value,
-        steps_per_update=td3bc.steps_per_update,
-    ),
+    "td3bc": _register(td3bc, "td3bc", "TD3+BC"),
+    "cql": _register(cql, "cql", "CQL"),
+    "bcq": _register(bcq, "bcq", "BCQ"),
 }
 
 

@@ -8,7 +8,8 @@ Policy improvement, every `policy_freq` critic updates, with lambda = alpha / E|
 followed by Polyak updates of both target networks with rate tau.
 
 One call of `update` performs `policy_freq` critic updates and one actor update. It is pure and jittable;
-the training loop scans it many times per host call and vmaps it over seeds.
+the training loop scans it many times per host call and vmaps it over seeds. A defense (defenses.py) adds
+its regularizer to J(Q) or J(pi).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from orad import replay
+from orad import defenses, replay
+from orad.defenses import NO_DEFENSE, Defense
 from orad.nets import CriticEnsemble, DeterministicActor
 from orad.options import option
 
@@ -80,10 +82,23 @@ def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3
     )
 
 
-def act(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+def attack_actor(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """Deterministic action for normalized observations (..., obs_dim)."""
     act_dim = jax.tree.leaves(actor_params)[-1].shape[-1]  # the bias of the last layer
     return _actor_net(config, act_dim).apply({"params": actor_params}, obs)
+
+
+def act(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array | None = None) -> jnp.ndarray:
+    """The policy acts deterministically: pi(s) (the key is unused)."""
+    return attack_actor(config, actor_params, obs)
+
+
+def actor_params(state: TD3BCState) -> Any:
+    return state.actor
+
+
+def critic_params(state: TD3BCState) -> Any:
+    return state.critic
 
 
 def smoothed_target_actions(config: TD3BCConfig, state: TD3BCState, next_obs: jnp.ndarray, key: jax.Array):
@@ -110,34 +125,40 @@ def q_value(config: TD3BCConfig, critic_params: Any, obs: jnp.ndarray, action: j
     return CriticEnsemble(config.hidden, num=1).apply({"params": q1_params}, obs, action)[0]
 
 
-def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, target: jnp.ndarray):
+def _critic_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, target: jnp.ndarray,
+                 defense: Defense = NO_DEFENSE, key: jax.Array | None = None):
     critic = _critic_net(config)
+    perturbed = defenses.critic_perturbation(defense, state, batch.obs, key)
 
     def loss_fn(params):
-        q = critic.apply({"params": params}, batch.obs, batch.action)
-        return ((q - target) ** 2).mean(axis=1).sum(), q[0].mean()
+        q_fn = lambda obs, action: critic.apply({"params": params}, obs, action)  # noqa: E731
+        q, penalty = defenses.critic_terms(defense, q_fn, batch.obs, batch.action, perturbed)
+        return ((q - target) ** 2).mean(axis=1).sum() + penalty, (q[0].mean(), penalty)
 
-    (loss, q_mean), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
+    (loss, (q_mean, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
     updates, critic_opt = optax.adam(config.critic_lr).update(grads, state.critic_opt, state.critic)
     state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt, step=state.step + 1)
-    return state, loss, q_mean
+    return state, loss, q_mean, penalty
 
 
-def _actor_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition):
+def _actor_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition, defense: Defense = NO_DEFENSE,
+                key: jax.Array | None = None):
     act_dim = batch.action.shape[-1]
     actor = _actor_net(config, act_dim)
     # Only Q1 enters the actor loss: slice it out of the ensemble so Q2 is not evaluated at all.
     q1_net = CriticEnsemble(config.hidden, num=1)
     q1_params = jax.tree.map(lambda p: p[:1], state.critic)
+    perturbed = defenses.actor_perturbation(defense, state, batch.obs, key)
 
     def loss_fn(params):
-        pi = actor.apply({"params": params}, batch.obs)
+        pi_fn = lambda obs: actor.apply({"params": params}, obs)  # noqa: E731
+        pi, penalty = defenses.actor_terms(defense, pi_fn, batch.obs, perturbed, batch.action)
         q = q1_net.apply({"params": q1_params}, batch.obs, pi)[0]
         lmbda = jax.lax.stop_gradient(config.alpha / jnp.abs(q).mean())
         bc = ((pi - batch.action) ** 2).mean()
-        return -lmbda * q.mean() + bc, (bc, lmbda)
+        return -lmbda * q.mean() + bc + penalty, (bc, lmbda, penalty)
 
-    (loss, (bc, lmbda)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.actor)
+    (loss, (bc, lmbda, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.actor)
     updates, actor_opt = optax.adam(config.actor_lr).update(grads, state.actor_opt, state.actor)
     actor_params = optax.apply_updates(state.actor, updates)
     state = state.replace(
@@ -146,35 +167,39 @@ def _actor_step(config: TD3BCConfig, state: TD3BCState, batch: replay.Transition
         actor_target=optax.incremental_update(actor_params, state.actor_target, config.tau),
         critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
     )
-    return state, loss, bc, lmbda
+    return state, loss, bc, lmbda, penalty
 
 
-def update(config: TD3BCConfig, state: TD3BCState, data: replay.Transition) -> tuple[TD3BCState, dict]:
+def update(config: TD3BCConfig, state: TD3BCState, data: replay.Transition,
+           defense: Defense = NO_DEFENSE) -> tuple[TD3BCState, dict]:
     """`policy_freq` critic updates on fresh mini-batches, then one actor + target update on the last one.
 
     The target networks only move at the actor step, so the TD targets of all `policy_freq` critic mini-batches
     are computed up front in one forward pass over policy_freq * batch_size rows: the same numbers as computing
     them step by step, with wider (faster) matrix products.
     """
-    rng, sample_key, noise_key = jax.random.split(state.rng, 3)
+    rng, sample_key, noise_key, attack_key = jax.random.split(state.rng, 4)
     state = state.replace(rng=rng)
     n, b = config.policy_freq, config.batch_size
+    attack_keys = jax.random.split(attack_key, n + 1)
     batches = replay.sample(data, sample_key, n * b)
     targets = td_targets(config, state, batches, noise_key).reshape(n, b)
     batches = jax.tree.map(lambda x: x.reshape(n, b, *x.shape[1:]), batches)
-    critic_losses, q_means = [], []
+    critic_losses, q_means, critic_penalties = [], [], []
     for i in range(n):
         batch = jax.tree.map(lambda x: x[i], batches)
-        state, loss, q_mean = _critic_step(config, state, batch, targets[i])
+        state, loss, q_mean, penalty = _critic_step(config, state, batch, targets[i], defense, attack_keys[i])
         critic_losses.append(loss)
         q_means.append(q_mean)
-    state, actor_loss, bc, lmbda = _actor_step(config, state, batch)
+        critic_penalties.append(penalty)
+    state, actor_loss, bc, lmbda, actor_penalty = _actor_step(config, state, batch, defense, attack_keys[n])
     metrics = {
         "critic_loss": jnp.mean(jnp.stack(critic_losses)),
         "actor_loss": actor_loss,
         "q_mean": jnp.mean(jnp.stack(q_means)),
         "bc_term": bc,
         "lambda": lmbda,
+        "defense_penalty": jnp.mean(jnp.stack(critic_penalties)) if defense.kind == "critic" else actor_penalty,
     }
     return state, metrics
 
@@ -182,3 +207,6 @@ def update(config: TD3BCConfig, state: TD3BCState, data: replay.Transition) -> t
 def steps_per_update(config: TD3BCConfig) -> int:
     """Gradient (critic) steps one `update` call performs."""
     return config.policy_freq
+
+
+CONFIG = TD3BCConfig

@@ -1,0 +1,269 @@
+"""Batch-Constrained deep Q-learning for continuous actions (Fujimoto, Meger & Precup, 2019).
+
+A conditional VAE G(a | s) models the data's actions; a perturbation network xi(s, a) in [-Phi, Phi] nudges
+its samples; twin critics score them. With candidates a_k = clip(a~_k + xi'(s', a~_k)), a~_k ~ G(. | s'):
+    VAE      L_G   = E[(D(s, z) - a)^2] + 0.5 KL(N(mu(s, a), sigma(s, a)) || N(0, 1)),   z ~ encoder
+    critic   y     = r + gamma (1 - done) max_k [lmbda min_j Q'_j(s', a_k) + (1 - lmbda) max_j Q'_j(s', a_k)]
+             J(Q)  = sum_i E[(Q_i(s, a) - y)^2]
+    actor    J(xi) = -E[Q_1(s, clip(a~ + xi(s, a~)))],  a~ ~ G(. | s)
+Acting: `n_action_samples` candidates per state, the one with the highest Q_1.
+
+Choices: the seed paper's overrides (critics and perturbation network 256-256, Adam 3e-4, batch 256, actor
+and target updates once every `policy_freq` = 2 critic updates; the VAE trains with every critic step on the
+same mini-batch); BCQ's own settings otherwise: VAE 750-750 with latent 2|A|, log-std clamped to [-4, 15],
+latent samples clipped to [-0.5, 0.5], Phi 0.05, lmbda 0.75, 10 candidates (the paper's number; the current
+sfujim/BCQ code and d3rlpy use 100), tau 0.005, gamma 0.99.
+
+BCQ's action is a sampled argmax with no gradient. Attacks and the actor defense use the differentiable
+surrogate pi~(s) = clip(a0 + xi(s, a0)), a0 = D(s, z = 0): the VAE's mean action perturbed once, the action
+BCQ's candidates scatter around (the VAE takes no gradient from the defense: it has its own loss).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from orad import defenses, replay
+from orad.defenses import NO_DEFENSE, Defense
+from orad.nets import MLP, CriticEnsemble
+from orad.options import option
+
+
+@dataclass(frozen=True)
+class BCQConfig:
+    """Hyperparameters of BCQ; defaults are the seed paper's overrides plus BCQ's own (see the module text)."""
+
+    phi: float = option(0.05, "largest perturbation xi of a VAE action, as a fraction of the action bound")
+    lmbda: float = option(0.75, "weight of the min over the twin target critics (1 - lmbda on the max)")
+    n_action_samples: int = option(10, "VAE candidates per state, for the target and for acting")
+    actor_lr: float = option(3e-4, "Adam learning rate of the perturbation network")
+    critic_lr: float = option(3e-4, "Adam learning rate of the critics")
+    vae_lr: float = option(3e-4, "Adam learning rate of the VAE")
+    batch_size: int = option(256, "transitions per mini-batch")
+    discount: float = option(0.99, "discount factor gamma")
+    tau: float = option(0.005, "Polyak rate of the target networks")
+    policy_freq: int = option(2, "critic (and VAE) updates per perturbation-network and target update")
+    hidden: tuple[int, ...] = option((256, 256), "hidden layer widths of the critics and the perturbation network")
+    vae_hidden: tuple[int, ...] = option((750, 750), "hidden layer widths of the VAE's encoder and decoder")
+    max_action: float = option(1.0, "action bound; actions lie in [-max_action, max_action]")
+
+
+class VAE(nn.Module):
+    """Conditional VAE over actions: encode (s, a) -> (mu, log_std) of z; decode (s, z) -> a."""
+
+    hidden: Sequence[int]
+    act_dim: int
+    max_action: float
+
+    def setup(self):
+        self.encoder = MLP(self.hidden, 4 * self.act_dim)  # mean and log-std of a 2|A|-dim latent
+        self.decoder = MLP(self.hidden, self.act_dim)
+
+    def encode(self, obs, action):
+        mean, log_std = jnp.split(self.encoder(jnp.concatenate([obs, action], -1)), 2, axis=-1)
+        return mean, jnp.clip(log_std, -4.0, 15.0)
+
+    def decode(self, obs, z):
+        return self.max_action * jnp.tanh(self.decoder(jnp.concatenate([obs, z], -1)))
+
+    def __call__(self, obs, action, key):
+        mean, log_std = self.encode(obs, action)
+        z = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return self.decode(obs, z), mean, log_std
+
+
+class Perturbation(nn.Module):
+    """xi(s, a): a -> clip(a + phi * max_action * tanh(MLP(s, a)), -max_action, max_action)."""
+
+    hidden: Sequence[int]
+    act_dim: int
+    phi: float
+    max_action: float
+
+    @nn.compact
+    def __call__(self, obs, action):
+        xi = self.phi * self.max_action * jnp.tanh(MLP(self.hidden, self.act_dim)(jnp.concatenate([obs, action], -1)))
+        return jnp.clip(action + xi, -self.max_action, self.max_action)
+
+
+class BCQState(struct.PyTreeNode):
+    vae: Any
+    actor: Any  # the perturbation network
+    critic: Any
+    actor_target: Any
+    critic_target: Any
+    vae_opt: Any
+    actor_opt: Any
+    critic_opt: Any
+    rng: jax.Array
+    step: jnp.ndarray
+
+
+def _vae(config: BCQConfig, act_dim: int) -> VAE:
+    return VAE(config.vae_hidden, act_dim, config.max_action)
+
+
+def _perturbation(config: BCQConfig, act_dim: int) -> Perturbation:
+    return Perturbation(config.hidden, act_dim, config.phi, config.max_action)
+
+
+def _critic_net(config: BCQConfig) -> CriticEnsemble:
+    return CriticEnsemble(config.hidden, num=2)
+
+
+def init(config: BCQConfig, key: jax.Array, obs_dim: int, act_dim: int) -> BCQState:
+    vae_key, actor_key, critic_key, noise_key, rng = jax.random.split(key, 5)
+    obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    vae = _vae(config, act_dim).init(vae_key, obs, act, noise_key)["params"]
+    actor = _perturbation(config, act_dim).init(actor_key, obs, act)["params"]
+    critic = _critic_net(config).init(critic_key, obs, act)["params"]
+    return BCQState(
+        vae=vae, actor=actor, critic=critic, actor_target=actor, critic_target=critic,
+        vae_opt=optax.adam(config.vae_lr).init(vae), actor_opt=optax.adam(config.actor_lr).init(actor),
+        critic_opt=optax.adam(config.critic_lr).init(critic), rng=rng, step=jnp.zeros((), jnp.int32),
+    )
+
+
+def _act_dim(vae_params: Any) -> int:
+    return vae_params["decoder"][f"Dense_{len(vae_params['decoder']) - 1}"]["bias"].shape[-1]
+
+
+def _decode(config: BCQConfig, vae_params, obs, key: jax.Array | None):
+    """VAE actions for obs (B, o): z ~ N(0, 1) clipped to [-0.5, 0.5], or z = 0 without a key."""
+    act_dim = _act_dim(vae_params)
+    shape = (*obs.shape[:-1], 2 * act_dim)
+    z = jnp.zeros(shape) if key is None else jnp.clip(jax.random.normal(key, shape), -0.5, 0.5)
+    return _vae(config, act_dim).apply({"params": vae_params}, obs, z, method=VAE.decode)
+
+
+def _perturb(config: BCQConfig, actor_params, obs, action):
+    return _perturbation(config, action.shape[-1]).apply({"params": actor_params}, obs, action)
+
+
+def attack_actor(config: BCQConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+    """The differentiable surrogate pi~(s) = clip(a0 + xi(s, a0)), a0 = D(s, z = 0)."""
+    a0 = _decode(config, jax.lax.stop_gradient(actor_params["vae"]), obs, None)
+    return _perturb(config, actor_params["actor"], obs, a0)
+
+
+def act(config: BCQConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array) -> jnp.ndarray:
+    """BCQ's action: of `n_action_samples` perturbed VAE candidates per state, the one with the highest Q1."""
+    n, lead = config.n_action_samples, obs.shape[:-1]
+    flat = obs.reshape(-1, obs.shape[-1])
+    repeated = jnp.repeat(flat, n, axis=0)  # (B * n, o): candidates of a state are adjacent
+    candidates = _perturb(config, actor_params["actor"], repeated, _decode(config, actor_params["vae"], repeated, key))
+    q = q_value(config, actor_params["critic"], repeated, candidates).reshape(-1, n)
+    best = candidates.reshape(flat.shape[0], n, -1)[jnp.arange(flat.shape[0]), jnp.argmax(q, axis=1)]
+    return best.reshape(*lead, -1)
+
+
+def actor_params(state: BCQState) -> Any:
+    return {"vae": state.vae, "actor": state.actor, "critic": state.critic}
+
+
+def critic_params(state: BCQState) -> Any:
+    return state.critic
+
+
+def q_value(config: BCQConfig, critic_params: Any, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+    """Q1(s, a): the critic BCQ's actor maximizes and the attacks target."""
+    q1_params = jax.tree.map(lambda p: p[:1], critic_params)
+    return CriticEnsemble(config.hidden, num=1).apply({"params": q1_params}, obs, action)[0]
+
+
+def _vae_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array):
+    vae = _vae(config, batch.action.shape[-1])
+
+    def loss_fn(params):
+        reconstruction, mean, log_std = vae.apply({"params": params}, batch.obs, batch.action, key)
+        recon = ((reconstruction - batch.action) ** 2).mean()
+        kl = -0.5 * (1 + 2 * log_std - mean**2 - jnp.exp(2 * log_std)).mean()
+        return recon + 0.5 * kl, recon
+
+    (loss, recon), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.vae)
+    updates, vae_opt = optax.adam(config.vae_lr).update(grads, state.vae_opt, state.vae)
+    return state.replace(vae=optax.apply_updates(state.vae, updates), vae_opt=vae_opt), loss
+
+
+def _critic_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array,
+                 defense: Defense = NO_DEFENSE):
+    critic = _critic_net(config)
+    n, b = config.n_action_samples, batch.obs.shape[0]
+    decode_key, attack_key = jax.random.split(key)
+    next_obs = jnp.repeat(batch.next_obs, n, axis=0)  # (B * n, o)
+    candidates = _perturb(config, state.actor_target, next_obs, _decode(config, state.vae, next_obs, decode_key))
+    target_q = critic.apply({"params": state.critic_target}, next_obs, candidates)  # (2, B * n)
+    target_q = config.lmbda * target_q.min(axis=0) + (1 - config.lmbda) * target_q.max(axis=0)
+    target_q = target_q.reshape(b, n).max(axis=1)
+    target = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * target_q)
+    perturbed = defenses.critic_perturbation(defense, state, batch.obs, attack_key)
+
+    def loss_fn(params):
+        q_fn = lambda obs, action: critic.apply({"params": params}, obs, action)  # noqa: E731
+        q, penalty = defenses.critic_terms(defense, q_fn, batch.obs, batch.action, perturbed)
+        return ((q - target) ** 2).mean(axis=1).sum() + penalty, (q[0].mean(), penalty)
+
+    (loss, (q_mean, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
+    updates, critic_opt = optax.adam(config.critic_lr).update(grads, state.critic_opt, state.critic)
+    state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt, step=state.step + 1)
+    return state, {"critic_loss": loss - penalty, "q_mean": q_mean, "critic_penalty": penalty}
+
+
+def _actor_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array,
+                defense: Defense = NO_DEFENSE):
+    decode_key, attack_key = jax.random.split(key)
+    sampled = jax.lax.stop_gradient(_decode(config, state.vae, batch.obs, decode_key))
+    perturbed = defenses.actor_perturbation(defense, state, batch.obs, attack_key)
+
+    def loss_fn(params):
+        surrogate = lambda obs: attack_actor(config, {"vae": state.vae, "actor": params}, obs)  # noqa: E731
+        _, penalty = defenses.actor_terms(defense, surrogate, batch.obs, perturbed, batch.action)
+        q = q_value(config, state.critic, batch.obs, _perturb(config, params, batch.obs, sampled))
+        return -q.mean() + penalty, penalty
+
+    (loss, penalty), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.actor)
+    updates, actor_opt = optax.adam(config.actor_lr).update(grads, state.actor_opt, state.actor)
+    actor = optax.apply_updates(state.actor, updates)
+    state = state.replace(
+        actor=actor, actor_opt=actor_opt,
+        actor_target=optax.incremental_update(actor, state.actor_target, config.tau),
+        critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
+    )
+    return state, {"actor_loss": loss, "actor_penalty": penalty}
+
+
+def update(config: BCQConfig, state: BCQState, data: replay.Transition,
+           defense: Defense = NO_DEFENSE) -> tuple[BCQState, dict]:
+    """`policy_freq` VAE + critic steps on fresh mini-batches, then one perturbation-network and target step."""
+    n, b = config.policy_freq, config.batch_size
+    rng, sample_key, *step_keys = jax.random.split(state.rng, 2 * n + 3)
+    state = state.replace(rng=rng)
+    batches = replay.sample(data, sample_key, n * b)
+    batches = jax.tree.map(lambda x: x.reshape(n, b, *x.shape[1:]), batches)
+    critic_metrics = []
+    for i in range(n):
+        batch = jax.tree.map(lambda x: x[i], batches)
+        state, vae_loss = _vae_step(config, state, batch, step_keys[2 * i])
+        state, metrics = _critic_step(config, state, batch, step_keys[2 * i + 1], defense)
+        critic_metrics.append({**metrics, "vae_loss": vae_loss})
+    state, actor_metrics = _actor_step(config, state, batch, step_keys[2 * n], defense)
+    metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_metrics])) for k in critic_metrics[0]}
+    metrics.update(actor_metrics)
+    critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
+    metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
+    return state, metrics
+
+
+def steps_per_update(config: BCQConfig) -> int:
+    return config.policy_freq
+
+
+CONFIG = BCQConfig

@@ -1,0 +1,224 @@
+"""Conservative Q-Learning for continuous actions (Kumar et al., 2020, "CQL(H)", SAC-style).
+
+Policy evaluation, for each critic i, with a' ~ pi(.|s') (no entropy term in the backup, no max-Q backup):
+    y      = r + gamma (1 - done) min_j Q'_j(s', a')
+    J(Q_i) = E[(Q_i(s, a) - y)^2] + alpha_cql * (E_s[T log sum_k exp(Q_i(s, a_k) / T - log mu(a_k))] - E[Q_i(s, a)])
+where the a_k are `n_actions` uniform actions (mu = 0.5^|A|), `n_actions` samples of pi(.|s) and `n_actions`
+of pi(.|s'), each scored at the state s and importance-weighted by its density (the official code's
+min_q_version 3). With `lagrange_gap > 0` the weight alpha_cql is tuned by dual descent so that the gap term
+stays near that value (CQL's Lagrange variant); otherwise it is fixed.
+Policy improvement (SAC): J(pi) = E[alpha log pi(a~|s) - min_i Q_i(s, a~)], a~ ~ pi(.|s), with automatic
+entropy tuning towards -|A|; then Polyak updates of the target critics.
+
+Choices, following the seed paper where it overrides CQL's own settings: 256-256 networks, Adam 3e-4 for actor
+and critics, batch 256, actor, temperature and target updates once every `policy_freq` = 2 critic updates.
+From CQL and its re-implementations (official code, CORL, JAX-CORL): alpha_cql 5 with Lagrange off
+(JAX-CORL; CORL uses 10), 10 sampled actions of each kind, temperature 1, target entropy -|A|, tau 0.005,
+gamma 0.99. Not done: the official code's 40k-step behaviour-cloning warm start of the actor. The policy acts
+deterministically at evaluation (tanh of the Gaussian mean); attacks and the actor defense use that action.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from orad import defenses, replay
+from orad.defenses import NO_DEFENSE, Defense
+from orad.nets import CriticEnsemble, TanhGaussianActor, tanh_gaussian_sample
+from orad.options import option
+
+
+@dataclass(frozen=True)
+class CQLConfig:
+    """Hyperparameters of CQL; defaults are the seed paper's overrides plus CQL's own (see the module text)."""
+
+    cql_alpha: float = option(5.0, "weight of the conservative term (the starting weight when Lagrange-tuned)")
+    lagrange_gap: float = option(0.0, "0: fixed cql_alpha; > 0: tune cql_alpha so the gap term stays at this value")
+    n_actions: int = option(10, "sampled actions per state, of each kind (uniform, pi(s), pi(s'))")
+    temperature: float = option(1.0, "temperature of the log-sum-exp")
+    actor_lr: float = option(3e-4, "Adam learning rate of the actor and the entropy temperature")
+    critic_lr: float = option(3e-4, "Adam learning rate of the critics (and of the Lagrange weight)")
+    batch_size: int = option(256, "transitions per mini-batch")
+    discount: float = option(0.99, "discount factor gamma")
+    tau: float = option(0.005, "Polyak rate of the target critics")
+    policy_freq: int = option(2, "critic updates per actor, temperature and target update")
+    hidden: tuple[int, ...] = option((256, 256), "hidden layer widths of actor and critics")
+
+
+class CQLState(struct.PyTreeNode):
+    actor: Any
+    critic: Any
+    critic_target: Any
+    log_alpha: jnp.ndarray  # SAC's entropy temperature
+    log_cql_alpha: jnp.ndarray  # the conservative weight (moves only with lagrange_gap > 0)
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    cql_alpha_opt: Any
+    rng: jax.Array
+    step: jnp.ndarray
+
+
+def _nets(config: CQLConfig, act_dim: int):
+    return TanhGaussianActor(config.hidden, act_dim), CriticEnsemble(config.hidden, num=2)
+
+
+def init(config: CQLConfig, key: jax.Array, obs_dim: int, act_dim: int) -> CQLState:
+    actor_key, critic_key, rng = jax.random.split(key, 3)
+    actor_net, critic_net = _nets(config, act_dim)
+    obs, act = jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim))
+    actor = actor_net.init(actor_key, obs)["params"]
+    critic = critic_net.init(critic_key, obs, act)["params"]
+    log_alpha, log_cql_alpha = jnp.zeros(()), jnp.log(jnp.asarray(config.cql_alpha, jnp.float32))
+    return CQLState(
+        actor=actor, critic=critic, critic_target=critic, log_alpha=log_alpha, log_cql_alpha=log_cql_alpha,
+        actor_opt=optax.adam(config.actor_lr).init(actor), critic_opt=optax.adam(config.critic_lr).init(critic),
+        alpha_opt=optax.adam(config.actor_lr).init(log_alpha),
+        cql_alpha_opt=optax.adam(config.critic_lr).init(log_cql_alpha), rng=rng, step=jnp.zeros((), jnp.int32),
+    )
+
+
+def _act_dim(actor_params: Any) -> int:
+    return jax.tree.leaves(actor_params)[-1].shape[-1] // 2  # the last layer outputs mean and log_std
+
+
+def attack_actor(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+    """The deterministic action tanh(mean(s))."""
+    mean, _ = TanhGaussianActor(config.hidden, _act_dim(actor_params)).apply({"params": actor_params}, obs)
+    return jnp.tanh(mean)
+
+
+def act(config: CQLConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array | None = None) -> jnp.ndarray:
+    """The policy acts deterministically at evaluation (the key is unused)."""
+    return attack_actor(config, actor_params, obs)
+
+
+def actor_params(state: CQLState) -> Any:
+    return state.actor
+
+
+def critic_params(state: CQLState) -> Any:
+    return state.critic
+
+
+def q_value(config: CQLConfig, critic_params: Any, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
+    """Q1(s, a): the critic the attacks target."""
+    q1_params = jax.tree.map(lambda p: p[:1], critic_params)
+    return CriticEnsemble(config.hidden, num=1).apply({"params": q1_params}, obs, action)[0]
+
+
+def _policy_samples(config: CQLConfig, actor_params, obs, key, n: int):
+    """n samples of pi(.|s) per state and their log-densities: (n, B, act_dim), (n, B); no gradient."""
+    actor_net = TanhGaussianActor(config.hidden, _act_dim(actor_params))
+    mean, log_std = actor_net.apply({"params": actor_params}, obs)
+    keys = jax.random.split(key, n)
+    actions, log_probs = jax.vmap(lambda k: tanh_gaussian_sample(mean, log_std, k))(keys)
+    return jax.lax.stop_gradient(actions), jax.lax.stop_gradient(log_probs)
+
+
+def _critic_step(config: CQLConfig, state: CQLState, batch: replay.Transition, key: jax.Array,
+                 defense: Defense = NO_DEFENSE):
+    act_dim = batch.action.shape[-1]
+    _, critic_net = _nets(config, act_dim)
+    n, b = config.n_actions, batch.obs.shape[0]
+    target_key, uniform_key, current_key, next_key, attack_key = jax.random.split(key, 5)
+
+    next_action, _ = _policy_samples(config, state.actor, batch.next_obs, target_key, 1)
+    next_q = critic_net.apply({"params": state.critic_target}, batch.next_obs, next_action[0]).min(axis=0)
+    target = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
+
+    # The 3n actions per state scored by the conservative term, each with the log-density it was drawn from.
+    uniform = jax.random.uniform(uniform_key, (n, b, act_dim), minval=-1.0, maxval=1.0)
+    current, current_log_prob = _policy_samples(config, state.actor, batch.obs, current_key, n)
+    following, following_log_prob = _policy_samples(config, state.actor, batch.next_obs, next_key, n)
+    sampled = jnp.concatenate([uniform, current, following])  # (3n, B, act_dim)
+    log_density = jnp.concatenate([jnp.full((n, b), act_dim * np.log(0.5)), current_log_prob, following_log_prob])
+    sampled_obs = jnp.broadcast_to(batch.obs, (3 * n, *batch.obs.shape)).reshape(3 * n * b, -1)
+    perturbed = defenses.critic_perturbation(defense, state, batch.obs, attack_key)
+    cql_alpha = jnp.exp(state.log_cql_alpha)
+
+    def loss_fn(params):
+        q_fn = lambda obs, action: critic_net.apply({"params": params}, obs, action)  # noqa: E731
+        q, penalty = defenses.critic_terms(defense, q_fn, batch.obs, batch.action, perturbed)  # (2, B)
+        q_sampled = q_fn(sampled_obs, sampled.reshape(3 * n * b, act_dim)).reshape(2, 3 * n, b)
+        soft_max = config.temperature * jax.nn.logsumexp((q_sampled - log_density) / config.temperature, axis=1)
+        gap = (soft_max - q).mean(axis=1)  # (2,): how much the critics favour unseen actions over the data's
+        td = ((q - target) ** 2).mean(axis=1)
+        loss = (td + cql_alpha * (gap - config.lagrange_gap)).sum() + penalty
+        return loss, (td.sum(), gap.mean(), q[0].mean(), penalty)
+
+    (loss, (td, gap, q_mean, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic)
+    updates, critic_opt = optax.adam(config.critic_lr).update(grads, state.critic_opt, state.critic)
+    state = state.replace(critic=optax.apply_updates(state.critic, updates), critic_opt=critic_opt, step=state.step + 1)
+    if config.lagrange_gap > 0:
+        # Dual ascent on alpha_cql >= 0 for the constraint gap <= lagrange_gap (the official code's
+        # alpha_prime loss, -alpha_cql * (gap - lagrange_gap) averaged over the twins), in log space.
+        cql_grad = -cql_alpha * (gap - config.lagrange_gap)
+        cql_updates, cql_opt = optax.adam(config.critic_lr).update(cql_grad, state.cql_alpha_opt)
+        state = state.replace(log_cql_alpha=jnp.clip(state.log_cql_alpha + cql_updates, -10.0, 13.8),
+                              cql_alpha_opt=cql_opt)
+    return state, {"critic_loss": td, "cql_gap": gap, "q_mean": q_mean, "critic_penalty": penalty}
+
+
+def _actor_step(config: CQLConfig, state: CQLState, batch: replay.Transition, key: jax.Array,
+                defense: Defense = NO_DEFENSE):
+    act_dim = batch.action.shape[-1]
+    actor_net, critic_net = _nets(config, act_dim)
+    sample_key, attack_key = jax.random.split(key)
+    alpha = jnp.exp(state.log_alpha)
+    perturbed = defenses.actor_perturbation(defense, state, batch.obs, attack_key)
+
+    def loss_fn(params):
+        net_fn = lambda obs: actor_net.apply({"params": params}, obs)  # noqa: E731
+        (mean, log_std), penalty = defenses.actor_terms(defense, net_fn, batch.obs, perturbed, batch.action,
+                                                        action_of=lambda out: jnp.tanh(out[0]))
+        action, log_prob = tanh_gaussian_sample(mean, log_std, sample_key)
+        q = critic_net.apply({"params": state.critic}, batch.obs, action).min(axis=0)
+        return (alpha * log_prob - q).mean() + penalty, (log_prob, penalty)
+
+    (loss, (log_prob, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.actor)
+    updates, actor_opt = optax.adam(config.actor_lr).update(grads, state.actor_opt, state.actor)
+    alpha_grad = -jax.lax.stop_gradient(log_prob - act_dim).mean()  # d/d log_alpha of -log_alpha E[log pi - |A|]
+    alpha_updates, alpha_opt = optax.adam(config.actor_lr).update(alpha_grad, state.alpha_opt)
+    state = state.replace(
+        actor=optax.apply_updates(state.actor, updates), actor_opt=actor_opt,
+        log_alpha=state.log_alpha + alpha_updates, alpha_opt=alpha_opt,
+        critic_target=optax.incremental_update(state.critic, state.critic_target, config.tau),
+    )
+    return state, {"actor_loss": loss, "alpha": alpha, "entropy": -log_prob.mean(), "actor_penalty": penalty}
+
+
+def update(config: CQLConfig, state: CQLState, data: replay.Transition,
+           defense: Defense = NO_DEFENSE) -> tuple[CQLState, dict]:
+    """`policy_freq` critic steps on fresh mini-batches, then one actor, temperature and target step."""
+    rng, sample_key, *step_keys = jax.random.split(state.rng, config.policy_freq + 3)
+    state = state.replace(rng=rng)
+    n, b = config.policy_freq, config.batch_size
+    batches = replay.sample(data, sample_key, n * b)
+    batches = jax.tree.map(lambda x: x.reshape(n, b, *x.shape[1:]), batches)
+    critic_metrics = []
+    for i in range(n):
+        batch = jax.tree.map(lambda x: x[i], batches)
+        state, metrics = _critic_step(config, state, batch, step_keys[i], defense)
+        critic_metrics.append(metrics)
+    state, actor_metrics = _actor_step(config, state, batch, step_keys[n], defense)
+    metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_metrics])) for k in critic_metrics[0]}
+    metrics.update(actor_metrics)
+    metrics["cql_alpha"] = jnp.exp(state.log_cql_alpha)
+    critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
+    metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
+    return state, metrics
+
+
+def steps_per_update(config: CQLConfig) -> int:
+    return config.policy_freq
+
+
+CONFIG = CQLConfig
