@@ -46,7 +46,7 @@ def test_policy_acts_on_raw_observations(trained_run, small_dataset_path):
     raw = dataset.observations[:7]
     for seed_index in (0, 1):
         params = jax.tree.map(lambda p: p[seed_index], policy.actor_params)
-        expected = policy.algo.act(policy.algo_config, params, (raw - mean) / std)
+        expected = policy.algo.act(policy.algo_config, params, (raw - mean) / std, jax.random.key(0))
         np.testing.assert_allclose(policy.act(raw, seed_index), expected, rtol=1e-5, atol=1e-6)
     assert policy(raw[0]).shape == (3,)
     assert np.abs(policy(raw)).max() <= 1.0

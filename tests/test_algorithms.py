@@ -1,0 +1,171 @@
+"""Every registered algorithm, with and without each defense: one contract, learning, and the defenses' effect.
+
+The contract runs on tiny networks and random data; learning and sensitivity train on a real Hopper-v5
+dataset (D4RL format) with small networks so the whole file stays within a couple of minutes.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import orad
+from orad import defenses, replay
+from orad.algos import ALGORITHMS, get_algorithm
+from orad.attacks import AttackConfig, AttackModel, make_attack
+from orad.data import d4rl
+from orad.defenses import DefenseConfig, make_defense
+from orad.envs import ENVS
+from orad.training import init_state, make_train_chunk, to_transitions
+from test_evaluate import _random_policy_return
+
+OBS, ACT = 5, 2
+TINY = {"td3bc": {}, "cql": {"n_actions": 3}, "bcq": {"n_action_samples": 3, "vae_hidden": (16, 16)}}
+
+
+def _config(name: str, hidden=(16, 16), batch_size=8, **extra):
+    algo = get_algorithm(name)
+    return algo, algo.config_cls(hidden=hidden, batch_size=batch_size, **{**TINY[name], **extra})
+
+
+def _random_data(n: int = 64) -> replay.Transition:
+    keys = jax.random.split(jax.random.key(7), 4)
+    return replay.Transition(obs=jax.random.normal(keys[0], (n, OBS)),
+                             action=jnp.tanh(jax.random.normal(keys[1], (n, ACT))),
+                             reward=jax.random.normal(keys[2], (n,)),
+                             next_obs=jax.random.normal(keys[3], (n, OBS)),
+                             done=(jnp.arange(n) % 10 == 0).astype(jnp.float32))
+
+
+@pytest.mark.parametrize("kind", ["none", "critic", "actor"])
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_update_contract(name, kind):
+    algo, config = _config(name)
+    defense = make_defense(DefenseConfig(kind=kind, lam=10.0), algo, config)
+    state = algo.init(config, jax.random.key(0), OBS, ACT)
+    update = jax.jit(lambda s: algo.update(config, s, _random_data(), defense))
+    new, metrics = update(state)
+    new, metrics = update(new)
+    assert int(new.step) == 2 * algo.steps_per_update(config)
+    for key in ("critic_loss", "actor_loss", "q_mean", "defense_penalty"):
+        assert np.isfinite(float(metrics[key])), (key, metrics)
+    assert (float(metrics["defense_penalty"]) > 0) == (kind != "none")
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), algo.actor_params(state), algo.actor_params(new))
+    assert all(jax.tree.leaves(moved))  # every parameter of the acting networks was trained
+    obs = jax.random.normal(jax.random.key(3), (6, OBS))
+    action = algo.act(config, algo.actor_params(new), obs, jax.random.key(4))
+    assert action.shape == (6, ACT) and float(jnp.abs(action).max()) <= 1.0
+    grad = jax.grad(lambda o: algo.attack_actor(config, algo.actor_params(new), o).sum())(obs)
+    assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).sum()) > 0
+    assert algo.q_value(config, algo.critic_params(new), obs, action).shape == (6,)
+
+
+def test_defense_terms_are_the_papers_regularizers():
+    """Exact values on a linear critic and actor: lambda * sum_i E[(Q_i(s~,a) - Q_i(s,a))^2] and
+    lambda * E[(pi(s~) - pi(s))^2] (or toward the data action)."""
+    w = jnp.array([[1.0, -2.0], [0.5, 3.0]])  # two linear critics Q_i(s, a) = w_i . s
+    q_fn = lambda obs, action: (obs @ w.T).T  # noqa: E731  (num=2, B)
+    obs = jnp.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    perturbed = obs + jnp.array([[0.1, -0.1], [0.0, 0.1], [-0.1, -0.1]])
+    action = jnp.zeros((3, 1))
+    defense = defenses.Defense("critic", 2.0, "clean", None)
+    q, penalty = defenses.critic_terms(defense, q_fn, obs, action, perturbed)
+    np.testing.assert_allclose(q, q_fn(obs, action))
+    expected = 2.0 * sum(((perturbed - obs) @ w[i]) ** 2 for i in range(2)).mean()
+    np.testing.assert_allclose(penalty, expected, rtol=1e-6)
+
+    pi_fn = lambda o: jnp.tanh(o[:, :1])  # noqa: E731
+    actor_defense = defenses.Defense("actor", 0.5, "clean", None)
+    pi, penalty = defenses.actor_terms(actor_defense, pi_fn, obs, perturbed, action + 0.3)
+    np.testing.assert_allclose(pi, pi_fn(obs))
+    np.testing.assert_allclose(penalty, 0.5 * ((pi_fn(perturbed) - pi_fn(obs)) ** 2).mean(), rtol=1e-6)
+    toward_data = defenses.Defense("actor", 0.5, "data", None)
+    _, penalty = defenses.actor_terms(toward_data, pi_fn, obs, perturbed, action + 0.3)
+    np.testing.assert_allclose(penalty, 0.5 * ((pi_fn(perturbed) - 0.3) ** 2).mean(), rtol=1e-6)
+    assert defenses.critic_terms(defenses.NO_DEFENSE, q_fn, obs, action, None)[1] == 0
+
+
+def test_training_attack_stays_in_the_ball_and_uses_the_current_networks():
+    algo, config = _config("td3bc")
+    defense = make_defense(DefenseConfig(kind="critic", eps=0.05), algo, config)
+    state = algo.init(config, jax.random.key(0), OBS, ACT)
+    obs = jax.random.normal(jax.random.key(1), (32, OBS))
+    perturbed = defense.perturb(state, obs, jax.random.key(2))
+    assert float(jnp.abs(perturbed - obs).max()) <= 0.05 + 1e-6
+    q_clean = algo.q_value(config, state.critic, obs, algo.attack_actor(config, state.actor, obs))
+    q_attacked = algo.q_value(config, state.critic, obs, algo.attack_actor(config, state.actor, perturbed))
+    assert float(q_attacked.mean()) < float(q_clean.mean())  # the critic attack lowers Q(s, pi(s~))
+
+
+# ---- on real data ---------------------------------------------------------------------------------------
+
+LEARN = {  # small networks; steps chosen so each run takes seconds here
+    "td3bc": dict(hidden=(256, 256), steps=2000),
+    "cql": dict(hidden=(64, 64), steps=2000, batch_size=128),
+    "bcq": dict(hidden=(64, 64), steps=2000, batch_size=128, vae_hidden=(64, 64)),
+}
+
+
+def _learn_config(name: str):
+    settings = dict(LEARN[name])
+    steps = settings.pop("steps")
+    algo = get_algorithm(name)
+    return algo, algo.config_cls(**settings), steps
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_each_algorithm_learns_on_real_data(name, small_dataset_path, tmp_path):
+    algo, config, steps = _learn_config(name)
+    run = orad.train(orad.TrainConfig(dataset=str(small_dataset_path), algo=name, steps=steps, seeds=(0,),
+                                      log_every=500, checkpoint_every=steps, algo_config=config),
+                     tmp_path / name, progress=False, log=lambda _: None)
+    assert run.updates_per_s > 0 and run.wall_clock_s > 0
+    result = orad.evaluate(orad.load_policy(tmp_path / name), episodes=5)
+    random_score = ENVS["hopper"].normalized_score(_random_policy_return(5, 12345))
+    assert result.normalized.mean() > random_score + 5, (name, result.normalized.mean(), random_score)
+
+
+def _train_in_memory(algo, config, defense_config, data, lower, upper, updates: int, seed: int = 0):
+    defense = make_defense(defense_config, algo, config, lower, upper)
+    state = init_state(algo, config, (seed,), OBS_HOPPER, ACT_HOPPER)
+    state, _ = make_train_chunk(algo, config, defense)(state, data, updates)
+    return jax.tree.map(lambda x: x[0], state)
+
+
+OBS_HOPPER, ACT_HOPPER = 11, 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["critic", "actor"])
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_path):
+    """Same data, seed and steps, with and without the defense; sensitivity measured under the same attack
+    (the defense's default training attack, run against each trained network)."""
+    dataset = d4rl.read(small_dataset_path)
+    mean, std = dataset.observation_stats()
+    data = to_transitions(dataset, mean, std)
+    algo, config, _ = _learn_config(name)
+    defense_config = DefenseConfig(kind=kind, lam=5.0)
+    updates = 600 // algo.steps_per_update(config)
+    plain = _train_in_memory(algo, config, DefenseConfig(), data, None, None, updates)
+    defended = _train_in_memory(algo, config, defense_config, data, None, None, updates)
+
+    obs, action = data.obs[:1024], data.action[:1024]
+    model = AttackModel(actor=lambda p, o: algo.attack_actor(config, p, o),
+                        q=lambda p, o, a: algo.q_value(config, p, o, a))
+    attack = jax.jit(make_attack(defense_config.training_attack, model, AttackConfig()))
+
+    def sensitivity(state) -> float:
+        params = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
+        perturbed = attack(params, obs, jax.random.key(11))
+        if kind == "critic":
+            q = lambda o: algo.q_value(config, params["critic"], o, action)  # noqa: E731
+            return float(jnp.abs(q(perturbed) - q(obs)).mean())
+        pi = lambda o: algo.attack_actor(config, params["actor"], o)  # noqa: E731
+        return float(jnp.linalg.norm(pi(perturbed) - pi(obs), axis=-1).mean())
+
+    without, with_defense = sensitivity(plain), sensitivity(defended)
+    assert with_defense < without, (name, kind, without, with_defense)
