@@ -90,7 +90,7 @@ def pgd(objective: Callable[[jnp.ndarray], jnp.ndarray], obs: jnp.ndarray, key: 
     def step(_, x):
         return jnp.clip(x + config.step_size * jnp.sign(grad(x)), lo, hi)
 
-    return jax.lax.fori_loop(0, config.steps, step, x)
+    return jax.lax.fori_loop(0, config.steps, step, x, unroll=True)
 
 
 def squared_action_distance(sigma_inv: jnp.ndarray | None = None):

@@ -1,7 +1,10 @@
 """Turn a finished (or stopped) online SAC run into zoo entries: `orad zoo export RUN_DIR`.
 
 Choices, made here once and recorded in the manifest:
-- expert: the last snapshot of the run (D4RL: "fully trained SAC").
+- expert: D4RL's "fully trained SAC". SAC's return swings a lot from snapshot to snapshot (Hopper: +-1000
+  between neighbours), so of the snapshots in the last 10% of the run the three with the highest (5-episode)
+  snapshot return are scored on the full episode count and the best is kept (its reported score is that
+  100-episode mean, so it is optimistic by at most the noise of picking the best of three).
 - medium: D4RL stops at about one third of the expert's return. Among the snapshots whose (5-episode) return
   is within 25% of expert/3, the one whose step is closest to D4RL's medium-replay size (hopper 402k,
   halfcheetah 202k, walker2d 302k) is taken, so that medium-replay has a D4RL-like size; if none is in the
@@ -82,15 +85,20 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         return {"file": rel, "sha256": zoo.sha256_of(out / rel), **meta}
 
     last = snapshots[-1]
-    expert_params = load(last["step"])
-    log(f"{env}: scoring the expert (step {last['step']}) on {episodes} episodes")
-    expert_score = score(expert_params)
-    medium = choose_medium(snapshots[:-1], expert_score["return_mean"], env)
+    late = [s for s in snapshots if s["step"] >= 0.9 * last["step"]]
+    candidates = sorted(late, key=lambda s: s.get("return_mean", 0.0), reverse=True)[:3]
+    scored = []
+    for candidate in candidates:
+        log(f"{env}: scoring expert candidate step {candidate['step']} on {episodes} episodes")
+        scored.append((score(load(candidate["step"])), candidate))
+    expert_score, expert = max(scored, key=lambda pair: pair[0]["return_mean"])
+    expert_params = load(expert["step"])
+    medium = choose_medium([s for s in snapshots if s["step"] < expert["step"]], expert_score["return_mean"], env)
     random_params = snapshot_params(sac.init(sac_config, jax.random.key(config["seed"]), spec.obs_dim,
                                              spec.act_dim).actor)
     log(f"{env}: medium = step {medium['step']}; scoring medium and random")
     policies = {
-        "expert": store(expert_params, f"{env}/expert.msgpack", {"step": last["step"], **expert_score}),
+        "expert": store(expert_params, f"{env}/expert.msgpack", {"step": expert["step"], **expert_score}),
         "medium": store(load(medium["step"]), f"{env}/medium.msgpack", {"step": medium["step"],
                                                                         **score(load(medium["step"]))}),
         "random": store(random_params, f"{env}/random.msgpack", {"step": 0, **score(random_params)}),
@@ -114,6 +122,7 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         "policies": policies,
         "reference_returns": {"random": policies["random"]["return_mean"], "expert": policies["expert"]["return_mean"]},
         "replay_path": {"warmup_steps": warmup, "size": int(medium["step"]), "segments": segments},
+        "expert_rule": "best 100-episode score of the 3 best-returning snapshots in the last 10% of the run",
         "medium_rule": "snapshot within 25% of expert/3, step closest to D4RL's medium-replay size",
     }
     manifest = zoo.load_manifest()
