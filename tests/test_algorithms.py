@@ -136,6 +136,9 @@ def _train_in_memory(algo, config, defense_config, data, lower, upper, updates: 
 
 
 OBS_HOPPER, ACT_HOPPER = 11, 3
+# CQL's losses are on the scale of Q itself (TD3+BC normalizes its actor loss by |Q|; BCQ's VAE loss is O(0.1)),
+# so the same lambda regularizes CQL far less: the test uses a lambda of the size CQL needs to show the effect.
+DEFENSE_LAM = {"td3bc": 10.0, "cql": 100.0, "bcq": 10.0}
 
 
 @pytest.mark.slow
@@ -148,8 +151,8 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
     mean, std = dataset.observation_stats()
     data = to_transitions(dataset, mean, std)
     algo, config, _ = _learn_config(name)
-    defense_config = DefenseConfig(kind=kind, lam=5.0)
-    updates = 600 // algo.steps_per_update(config)
+    defense_config = DefenseConfig(kind=kind, lam=DEFENSE_LAM[name])
+    updates = 800 // algo.steps_per_update(config)
     plain = _train_in_memory(algo, config, DefenseConfig(), data, None, None, updates)
     defended = _train_in_memory(algo, config, defense_config, data, None, None, updates)
 
@@ -168,4 +171,4 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
         return float(jnp.linalg.norm(pi(perturbed) - pi(obs), axis=-1).mean())
 
     without, with_defense = sensitivity(plain), sensitivity(defended)
-    assert with_defense < without, (name, kind, without, with_defense)
+    assert with_defense < 0.9 * without, (name, kind, without, with_defense)  # measured here: 0.4-0.8x

@@ -9,14 +9,18 @@ its samples; twin critics score them. With candidates a_k = clip(a~_k + xi'(s', 
 Acting: `n_action_samples` candidates per state, the one with the highest Q_1.
 
 Choices: the seed paper's overrides (critics and perturbation network 256-256, Adam 3e-4, batch 256, actor
-and target updates once every `policy_freq` = 2 critic updates; the VAE trains with every critic step on the
-same mini-batch); BCQ's own settings otherwise: VAE 750-750 with latent 2|A|, log-std clamped to [-4, 15],
+and target updates once every `policy_freq` = 2 critic updates). BCQ's policy is the pair (G, xi), so both
+train in the policy-improvement step, on the same mini-batch, once every `policy_freq` critic steps (the
+original trains G every iteration); BCQ's own settings otherwise: VAE 750-750 with latent 2|A|, log-std clamped to [-4, 15],
 latent samples clipped to [-0.5, 0.5], Phi 0.05, lmbda 0.75, 10 candidates (the paper's number; the current
 sfujim/BCQ code and d3rlpy use 100), tau 0.005, gamma 0.99.
 
 BCQ's action is a sampled argmax with no gradient. Attacks and the actor defense use the differentiable
 surrogate pi~(s) = clip(a0 + xi(s, a0)), a0 = D(s, z = 0): the VAE's mean action perturbed once, the action
-BCQ's candidates scatter around (the VAE takes no gradient from the defense: it has its own loss).
+BCQ's candidates scatter around. The actor defense smooths both parts of the policy with one s~ per step:
+lambda * E[(D(s~, 0) - D(s, 0))^2] joins the VAE's loss and lambda * E[(pi~(s~) - pi~(s))^2] (with D fixed)
+the perturbation network's (xi alone moves an action by at most Phi, so smoothing it alone would barely
+change BCQ's sensitivity).
 """
 
 from __future__ import annotations
@@ -179,14 +183,17 @@ def q_value(config: BCQConfig, critic_params: Any, obs: jnp.ndarray, action: jnp
     return CriticEnsemble(config.hidden, num=1).apply({"params": q1_params}, obs, action)[0]
 
 
-def _vae_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array):
+def _vae_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array,
+              defense: Defense = NO_DEFENSE, perturbed: jnp.ndarray | None = None):
     vae = _vae(config, batch.action.shape[-1])
 
     def loss_fn(params):
         reconstruction, mean, log_std = vae.apply({"params": params}, batch.obs, batch.action, key)
         recon = ((reconstruction - batch.action) ** 2).mean()
         kl = -0.5 * (1 + 2 * log_std - mean**2 - jnp.exp(2 * log_std)).mean()
-        return recon + 0.5 * kl, recon
+        mean_action = lambda obs: _decode(config, params, obs, None)  # noqa: E731
+        _, penalty = defenses.actor_terms(defense, mean_action, batch.obs, perturbed, batch.action)
+        return recon + 0.5 * kl + penalty, recon
 
     (loss, recon), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.vae)
     updates, vae_opt = optax.adam(config.vae_lr).update(grads, state.vae_opt, state.vae)
@@ -218,10 +225,8 @@ def _critic_step(config: BCQConfig, state: BCQState, batch: replay.Transition, k
 
 
 def _actor_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key: jax.Array,
-                defense: Defense = NO_DEFENSE):
-    decode_key, attack_key = jax.random.split(key)
-    sampled = jax.lax.stop_gradient(_decode(config, state.vae, batch.obs, decode_key))
-    perturbed = defenses.actor_perturbation(defense, state, batch.obs, attack_key)
+                defense: Defense = NO_DEFENSE, perturbed: jnp.ndarray | None = None):
+    sampled = jax.lax.stop_gradient(_decode(config, state.vae, batch.obs, key))
 
     def loss_fn(params):
         surrogate = lambda obs: attack_actor(config, {"vae": state.vae, "actor": params}, obs)  # noqa: E731
@@ -242,21 +247,22 @@ def _actor_step(config: BCQConfig, state: BCQState, batch: replay.Transition, ke
 
 def update(config: BCQConfig, state: BCQState, data: replay.Transition,
            defense: Defense = NO_DEFENSE) -> tuple[BCQState, dict]:
-    """`policy_freq` VAE + critic steps on fresh mini-batches, then one perturbation-network and target step."""
+    """`policy_freq` critic steps on fresh mini-batches, then one VAE, perturbation-network and target step."""
     n, b = config.policy_freq, config.batch_size
-    rng, sample_key, *step_keys = jax.random.split(state.rng, 2 * n + 3)
+    rng, sample_key, vae_key, actor_key, attack_key, *step_keys = jax.random.split(state.rng, n + 5)
     state = state.replace(rng=rng)
     batches = replay.sample(data, sample_key, n * b)
     batches = jax.tree.map(lambda x: x.reshape(n, b, *x.shape[1:]), batches)
     critic_metrics = []
     for i in range(n):
         batch = jax.tree.map(lambda x: x[i], batches)
-        state, vae_loss = _vae_step(config, state, batch, step_keys[2 * i])
-        state, metrics = _critic_step(config, state, batch, step_keys[2 * i + 1], defense)
-        critic_metrics.append({**metrics, "vae_loss": vae_loss})
-    state, actor_metrics = _actor_step(config, state, batch, step_keys[2 * n], defense)
+        state, metrics = _critic_step(config, state, batch, step_keys[i], defense)
+        critic_metrics.append(metrics)
+    perturbed = defenses.actor_perturbation(defense, state, batch.obs, attack_key)  # one s~ for G and xi
+    state, vae_loss = _vae_step(config, state, batch, vae_key, defense, perturbed)
+    state, actor_metrics = _actor_step(config, state, batch, actor_key, defense, perturbed)
     metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_metrics])) for k in critic_metrics[0]}
-    metrics.update(actor_metrics)
+    metrics.update(actor_metrics, vae_loss=vae_loss)
     critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
     metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
     return state, metrics
