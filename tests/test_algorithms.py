@@ -19,6 +19,7 @@ from orad.data import d4rl
 from orad.defenses import DefenseConfig, make_defense
 from orad.envs import ENVS
 from orad.training import init_state, make_train_chunk, to_transitions
+from conftest import run_cli
 from test_evaluate import _random_policy_return
 
 OBS, ACT = 5, 2
@@ -172,3 +173,37 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
 
     without, with_defense = sensitivity(plain), sensitivity(defended)
     assert with_defense < 0.9 * without, (name, kind, without, with_defense)  # measured here: 0.4-0.8x
+
+
+@pytest.mark.slow
+def test_cli_trains_a_defended_cql_run_and_records_its_cost(small_dataset_path, tmp_path):
+    out = tmp_path / "cql-ad"
+    args = ["train", "--dataset", str(small_dataset_path), "--algo", "cql", "--hidden", "32,32", "--n-actions", "3",
+            "--defense", "actor", "--lam", "2", "--defense-attack", "random", "--steps", "200", "--log-every", "100",
+            "--out", str(out), "--json", "--no-progress"]
+    done = run_cli(*args)
+    assert done.returncode == 0, done.stderr
+    import json
+
+    summary = json.loads(done.stdout)
+    assert summary["algo"] == "cql" and summary["defense"]["kind"] == "actor" and summary["defense"]["lam"] == 2
+    assert summary["updates_per_s"] > 0 and summary["wall_clock_s"] > 0
+    assert summary["final_metrics"][0]["defense_penalty"] > 0
+    run = json.loads((out / "run.json").read_text())
+    assert run["identity"]["train"]["defense"]["attack"] == "random"  # the defense is part of the run identity
+    policy = orad.load_policy(out)
+    assert policy.algo.name == "cql"
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [100, 200] and all(r["steps_per_s"] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_divergence_stops_with_a_clear_message(small_dataset_path, tmp_path):
+    out = tmp_path / "diverging"
+    args = ["train", "--dataset", str(small_dataset_path), "--algo", "cql", "--hidden", "32,32", "--n-actions", "3",
+            "--critic-lr", "100", "--steps", "1000", "--log-every", "100", "--out", str(out), "--no-progress"]
+    done = run_cli(*args)
+    assert done.returncode == 2
+    assert "orad: error: training diverged: critic_loss" in done.stderr and "Traceback" not in done.stderr
+    assert "no checkpoint had been written yet" in done.stderr
+    assert not (out / "policy.msgpack").exists() and not (out / "result.json").exists()

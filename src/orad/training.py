@@ -105,6 +105,8 @@ def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
             raise ConfigError(f"{flag} must be a positive integer (got {value})")
         if isinstance(value, float) and not (np.isfinite(value) and value >= 0):
             raise ConfigError(f"{flag} must be a non-negative number (got {value})")
+        if field.name in ("discount", "tau", "lmbda") and value > 1:
+            raise ConfigError(f"{flag} must lie in [0, 1] (got {value})")
         if isinstance(value, tuple) and (not value or any(not isinstance(v, int) or v < 1 for v in value)):
             raise ConfigError(f"{flag} must be positive integers (got {','.join(map(str, value))})")
     return algo, algo_config
@@ -197,8 +199,12 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     per_update = algo.steps_per_update(algo_config)
     last_metrics: list[dict] = []
 
+    checkpoint_step = step if resuming and run.checkpoint_file.is_file() else None
+
     def save_checkpoint(at_step: int, state_at_step) -> None:
+        nonlocal checkpoint_step
         checkpoint.save(run.checkpoint_file, state_at_step, {"step": at_step, "elapsed_s": elapsed})
+        checkpoint_step = at_step
 
     bar = _progress_bar(config.steps, step, progress)
     try:
@@ -208,7 +214,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
             new_state, metrics = train_chunk(state, data, n // per_update)
             metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
             seconds = time.perf_counter() - started
-            _check_finite(metrics, step + n, config.seeds, run)
+            _check_finite(metrics, step + n, config.seeds, run, checkpoint_step)
             state, step, elapsed = new_state, step + n, elapsed + seconds
             last_metrics = [
                 {"step": step, "seed": seed, **{k: float(v[i]) for k, v in metrics.items()},
@@ -262,14 +268,16 @@ def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: st
     checkpoint.save(run.policy_file, params, meta)
 
 
-def _check_finite(metrics: dict, step: int, seeds, run: RunDir) -> None:
+def _check_finite(metrics: dict, step: int, seeds, run: RunDir, checkpoint_step: int | None) -> None:
     for name, values in metrics.items():
         bad = ~np.isfinite(values) | (np.abs(values) > 1e8)
         if bad.any():
             seed = seeds[int(np.flatnonzero(bad)[0])]
+            kept = f"the last good checkpoint (step {checkpoint_step}) is kept in {run.checkpoint_file}" \
+                if checkpoint_step is not None else "no checkpoint had been written yet"
             raise DivergenceError(
-                f"training diverged: {name} = {float(values[bad][0])} for seed {seed} by step {step}; "
-                f"stopped, the last good checkpoint is kept in {run.checkpoint_file}"
+                f"training diverged: {name} = {float(values[bad][0])} for seed {seed} by step {step}; stopped, "
+                f"{kept}. Lower the learning rates or lambda, or check the dataset's reward scale"
             )
 
 
