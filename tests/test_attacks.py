@@ -89,15 +89,15 @@ def test_on_a_trained_run_critic_and_actor_attacks_beat_random(trained_run, smal
     obs = jnp.asarray(policy.normalize(dataset.observations[::20][:256]))
     params = {"actor": jax.tree.map(lambda p: p[0], policy.actor_params),
               "critic": jax.tree.map(lambda p: p[0], policy.critic_params)}
-    model = AttackModel(actor=policy.act_normalized, q=policy.q_value)
+    model = AttackModel(actor=policy.attack_actor, q=policy.q_value)
     config = AttackConfig()  # the paper's eps 0.05, 5 steps of 0.01
     perturbed = {name: make_attack(name, model, config)(params, obs, jax.random.key(0))
                  for name in ("random", "critic", "actor")}
-    q_after = {n: float(policy.q_value(params["critic"], obs, policy.act_normalized(params["actor"], x)).mean())
+    q_after = {n: float(policy.q_value(params["critic"], obs, policy.attack_actor(params["actor"], x)).mean())
                for n, x in perturbed.items()}
     assert q_after["critic"] < q_after["random"], q_after
-    clean_action = policy.act_normalized(params["actor"], obs)
-    moved = {n: float(jnp.linalg.norm(policy.act_normalized(params["actor"], x) - clean_action, axis=-1).mean())
+    clean_action = policy.attack_actor(params["actor"], obs)
+    moved = {n: float(jnp.linalg.norm(policy.attack_actor(params["actor"], x) - clean_action, axis=-1).mean())
              for n, x in perturbed.items()}
     assert moved["actor"] > moved["random"], moved
 
