@@ -2,7 +2,7 @@
 
 Choices, made here once and recorded in the manifest:
 - expert: D4RL's "fully trained SAC". SAC's return swings a lot from snapshot to snapshot (Hopper: +-1000
-  between neighbours), so of the snapshots in the last 10% of the run the three with the highest (5-episode)
+  between neighbours), so of the snapshots in the last 20% of the run the three with the highest (5-episode)
   snapshot return are scored on the full episode count and the best is kept (its reported score is that
   100-episode mean, so it is optimistic by at most the noise of picking the best of three).
 - medium: D4RL stops at about one third of the expert's return. Among the snapshots whose (5-episode) return
@@ -85,7 +85,7 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         return {"file": rel, "sha256": zoo.sha256_of(out / rel), **meta}
 
     last = snapshots[-1]
-    late = [s for s in snapshots if s["step"] >= 0.9 * last["step"]]
+    late = [s for s in snapshots if s["step"] >= 0.8 * last["step"]]
     candidates = sorted(late, key=lambda s: s.get("return_mean", 0.0), reverse=True)[:3]
     scored = []
     for candidate in candidates:
@@ -122,7 +122,7 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         "policies": policies,
         "reference_returns": {"random": policies["random"]["return_mean"], "expert": policies["expert"]["return_mean"]},
         "replay_path": {"warmup_steps": warmup, "size": int(medium["step"]), "segments": segments},
-        "expert_rule": "best 100-episode score of the 3 best-returning snapshots in the last 10% of the run",
+        "expert_rule": "best 100-episode score of the 3 best-returning snapshots in the last 20% of the run",
         "medium_rule": "snapshot within 25% of expert/3, step closest to D4RL's medium-replay size",
     }
     manifest = zoo.load_manifest()
