@@ -14,12 +14,18 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[test]'
 	touch $(STAMP)
 
-# The main job on the embedded default dataset: train TD3+BC (2 seeds), evaluate it clean, then under the
-# random, critic and actor attacks at two radii; each step prints a result table.
+# The main job on the embedded default: build hopper-medium-replay from the committed zoo (D4RL protocol on
+# Hopper-v5), train TD3+BC with and without the actor defense (2 seeds each), evaluate, then attack both with
+# the random, critic and actor attacks at two radii; each step prints a result table.
 demo: $(STAMP)
-	$(BIN)/orad train --dataset hopper-standin --steps 10000 --seeds 0,1 --out runs/demo
-	$(BIN)/orad eval runs/demo --episodes 10
-	$(BIN)/orad attack runs/demo --attacks clean,random,critic,actor --eps 0.05,0.2 --step-size 0.04 --episodes 5
+	$(BIN)/orad data build hopper-medium-replay
+	$(BIN)/orad train --dataset hopper-medium-replay --steps 10000 --seeds 0,1 --out runs/demo/td3bc
+	$(BIN)/orad train --dataset hopper-medium-replay --steps 10000 --seeds 0,1 --defense actor --lam 1 \
+		--out runs/demo/td3bc-actor-defense
+	$(BIN)/orad eval runs/demo/td3bc --episodes 10
+	$(BIN)/orad attack runs/demo/td3bc --attacks clean,random,critic,actor --eps 0.05,0.2 --step-size 0.04 --episodes 5
+	$(BIN)/orad attack runs/demo/td3bc-actor-defense --attacks clean,random,critic,actor --eps 0.05,0.2 \
+		--step-size 0.04 --episodes 5
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
@@ -29,6 +35,8 @@ test-fast: $(STAMP)
 
 bench: $(STAMP) peer-venv
 	$(BIN)/python benchmarks/td3bc_speed.py
+	$(BIN)/python benchmarks/algo_speed.py
+	$(BIN)/python benchmarks/attack_speed.py
 	$(BIN)/python benchmarks/data_speed.py
 
 # d3rlpy, the PyTorch peer of the benchmarks, in a virtual environment of its own (it pins gymnasium 1.0).

@@ -1,4 +1,4 @@
-"""Shared fixtures: an isolated $ORAD_HOME, a small stand-in dataset, and one short trained run."""
+"""Shared fixtures: an isolated $ORAD_HOME, a small built D4RL-protocol dataset, and one short trained run."""
 
 from __future__ import annotations
 
@@ -22,10 +22,11 @@ def orad_home(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def small_dataset_path(tmp_path_factory) -> Path:
-    """A real Hopper-v5 dataset from the scripted stand-in policy, 6000 transitions, D4RL format."""
-    from orad.data import standin
+    """hopper-medium as `orad data build` makes it from the committed zoo, cut to 6000 transitions (Hopper-v5,
+    D4RL format: SAC's sampled actions, terminals where the hopper falls, timeouts at 1000 steps)."""
+    from orad.data import builder
 
-    return standin.build(tmp_path_factory.mktemp("data") / "hopper-small.hdf5", transitions=6000, seed=0)
+    return builder.build("hopper-medium", tmp_path_factory.mktemp("data") / "hopper-small.hdf5", transitions=6000)
 
 
 @pytest.fixture(scope="session")

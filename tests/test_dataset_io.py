@@ -60,7 +60,7 @@ def test_d4rl_round_trip_keeps_every_array_and_flag(small_dataset_path, tmp_path
         assert f["infos/qvel"].shape == (original.size, 6)
 
 
-def test_standin_dataset_has_d4rl_episode_semantics(small_dataset_path):
+def test_built_dataset_has_d4rl_episode_semantics(small_dataset_path):
     dataset = d4rl.read(small_dataset_path)
     assert not (dataset.terminals & dataset.timeouts).any()
     assert dataset.episode_lengths.max() <= 1000

@@ -35,7 +35,7 @@ from orad.rundir import RunDir
 class TrainConfig:
     """One training run: which data, which algorithm, how long, which seeds."""
 
-    dataset: str = option("hopper-standin", "dataset name (see `orad data list`) or a .hdf5/.npz/Minari path")
+    dataset: str = option("hopper-medium-replay", "dataset name (see `orad data list`) or a .hdf5/.npz/Minari path")
     algo: str = option("td3bc", "offline RL algorithm: td3bc, cql or bcq")
     env: str = option("", "environment (hopper, halfcheetah, walker2d); empty: taken from the dataset")
     steps: int = option(500_000, "gradient steps per seed (the paper trains 500k)")
