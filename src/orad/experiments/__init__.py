@@ -1,0 +1,1 @@
+"""Experiments at scale: grid specs (spec.py) and their presets (presets/*.toml)."""

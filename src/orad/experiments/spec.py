@@ -1,0 +1,199 @@
+"""Experiment specs: a TOML grid of training runs and the evaluations of each, validated before anything runs.
+
+    name = "smoke"
+    [train]
+    algos = ["td3bc"]                      # td3bc, cql, bcq
+    datasets = ["hopper-medium-replay"]    # names of `orad data list` (built on first use) or paths
+    defenses = ["none", "critic", "actor"]
+    training_attacks = ["default"]         # per defended run; "default": critic for the critic defense, actor for the actor one
+    lambdas = [1.0]                        # per defended run
+    seeds = [0, 1]
+    steps = 2000
+    [eval]
+    attacks = ["clean", "random", "critic", "actor"]
+    eps = [0.05]
+    episodes = 5
+    pgd_steps = 5
+    step_size = 0.01
+
+The grid is algos x datasets x (none + defenses x training attacks x lambdas) x seeds; an undefended run has
+no attack or lambda. Several grids are written as an array of tables, `[[train]]`, and their union is run
+(the paper's preset: all three algorithms undefended on walker2d, plus TD3+BC's defense grid). Every training run is then evaluated under attacks x eps (clean once). A `TrainJob` is
+one (configuration, seed), identified by the hash of its settings, so the same spec always yields the same
+jobs and a results store can tell finished work from new work.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from orad.algos import ALGORITHMS
+from orad.attacks import ATTACKS
+from orad.defenses import DEFAULT_ATTACK, DEFENSES, TRAINING_ATTACKS
+from orad.errors import ConfigError
+
+TRAIN_KEYS = {"algos", "datasets", "defenses", "training_attacks", "lambdas", "seeds", "steps"}
+EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size"}
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    algo: str
+    dataset: str
+    defense: str
+    training_attack: str  # "" without a defense
+    lam: float  # 0 without a defense
+    seed: int
+    steps: int
+
+    @property
+    def key(self) -> str:
+        """Stable id of this job: the hash of its settings."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def label(self) -> str:
+        defense = "" if self.defense == "none" else f"+{self.defense}({self.training_attack},{self.lam:g})"
+        return f"{self.algo}{defense}/{self.dataset}/seed{self.seed}"
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    attacks: tuple[str, ...]
+    eps: tuple[float, ...]
+    episodes: int
+    pgd_steps: int
+    step_size: float
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    name: str
+    jobs: tuple[TrainJob, ...]
+    evaluation: EvalSettings
+
+    @property
+    def evaluations(self) -> tuple[tuple[str, float], ...]:
+        """(attack, eps) pairs every run is evaluated under; clean once, at eps 0."""
+        pairs = [("clean", 0.0)] if "clean" in self.evaluation.attacks else []
+        pairs += [(a, e) for a in self.evaluation.attacks if a != "clean" for e in self.evaluation.eps]
+        return tuple(pairs)
+
+
+def _list(section: dict, key: str, kind, where: str, allowed=None) -> tuple:
+    value = section.get(key)
+    if not isinstance(value, list) or not value:
+        raise ConfigError(f"{where}: [{key}] must be a non-empty list (got {value!r})")
+    out = []
+    for item in value:
+        if kind is float and isinstance(item, int) and not isinstance(item, bool):
+            item = float(item)
+        if not isinstance(item, kind) or isinstance(item, bool):
+            raise ConfigError(f"{where}: {key} holds {item!r}; expected {kind.__name__}s")
+        if allowed is not None and item not in allowed:
+            raise ConfigError(f"{where}: unknown {key[:-1] if key.endswith('s') else key} {item!r}; valid: "
+                              f"{', '.join(allowed)}")
+        out.append(item)
+    if len(set(out)) != len(out):
+        raise ConfigError(f"{where}: {key} has repeats ({value!r})")
+    return tuple(out)
+
+
+def _positive_int(section: dict, key: str, where: str) -> int:
+    value = section.get(key)
+    if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+        raise ConfigError(f"{where}: {key} must be a positive integer (got {value!r})")
+    return value
+
+
+def _non_negative(values, key: str, where: str) -> None:
+    for v in values:
+        if not v >= 0 or v == float("inf"):
+            raise ConfigError(f"{where}: {key} must be non-negative numbers (got {v!r})")
+
+
+def _train_jobs(train: dict, where: str) -> list[TrainJob]:
+    extra = set(train) - TRAIN_KEYS
+    if extra:
+        raise ConfigError(f"{where}: unknown key(s) in [train]: {', '.join(sorted(extra))}; "
+                          f"valid: {', '.join(sorted(TRAIN_KEYS))}")
+    algos = _list(train, "algos", str, where, tuple(ALGORITHMS))
+    datasets = _list(train, "datasets", str, where)
+    defenses = _list(train, "defenses", str, where, DEFENSES)
+    defended = [d for d in defenses if d != "none"]
+    attacks = _list(train, "training_attacks", str, where, ("default", *TRAINING_ATTACKS)) if defended else ()
+    lambdas = _list(train, "lambdas", float, where) if defended else ()
+    _non_negative(lambdas, "lambdas", where)
+    seeds = _list(train, "seeds", int, where)
+    _non_negative(seeds, "seeds", where)
+    steps = _positive_int(train, "steps", where)
+    if steps % 2:
+        raise ConfigError(f"{where}: steps must be even (actor and targets update every 2 critic steps; got {steps})")
+    jobs = []
+    for algo in algos:
+        for dataset in datasets:
+            variants = [("none", "", 0.0)] if "none" in defenses else []
+            for defense in defended:
+                for attack in attacks:
+                    for lam in lambdas:
+                        variants.append((defense, DEFAULT_ATTACK[defense] if attack == "default" else attack, lam))
+            for defense, attack, lam in dict.fromkeys(variants):  # "default" may repeat an explicit attack
+                for seed in seeds:
+                    jobs.append(TrainJob(algo, dataset, defense, attack, lam, seed, steps))
+    return jobs
+
+
+def parse(text: str, where: str = "<spec>") -> ExperimentSpec:
+    """An `ExperimentSpec` from TOML text; every problem is one `ConfigError` naming the key."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{where}: not valid TOML ({err})") from None
+    unknown = set(raw) - {"name", "train", "eval"}
+    if unknown:
+        raise ConfigError(f"{where}: unknown top-level key(s) {', '.join(sorted(unknown))}; valid: name, train, eval")
+    name = raw.get("name", Path(where).stem)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{where}: name must be a non-empty string")
+    train, evaluation = raw.get("train"), raw.get("eval")
+    blocks = train if isinstance(train, list) else [train]
+    if not blocks or not all(isinstance(b, dict) for b in blocks) or not isinstance(evaluation, dict):
+        raise ConfigError(f"{where}: needs a [train] table (or [[train]] tables) and an [eval] table")
+    extra = set(evaluation) - EVAL_KEYS
+    if extra:
+        raise ConfigError(f"{where}: unknown key(s) in [eval]: {', '.join(sorted(extra))}; "
+                          f"valid: {', '.join(sorted(EVAL_KEYS))}")
+    jobs = list(dict.fromkeys(job for block in blocks for job in _train_jobs(block, where)))
+
+    eval_attacks = _list(evaluation, "attacks", str, where, ("clean", *ATTACKS))
+    eps = _list(evaluation, "eps", float, where) if any(a != "clean" for a in eval_attacks) else (0.0,)
+    _non_negative(eps, "eps", where)
+    step_size = evaluation.get("step_size", 0.01)
+    if not isinstance(step_size, (int, float)) or isinstance(step_size, bool) or not step_size >= 0:
+        raise ConfigError(f"{where}: step_size must be a non-negative number (got {step_size!r})")
+    settings = EvalSettings(eval_attacks, eps, _positive_int(evaluation, "episodes", where),
+                            _positive_int({"pgd_steps": evaluation.get("pgd_steps", 5)}, "pgd_steps", where),
+                            float(step_size))
+    return ExperimentSpec(name, tuple(jobs), settings)
+
+
+PRESETS = Path(__file__).resolve().parent / "presets"
+
+
+def load(path_or_preset: str) -> ExperimentSpec:
+    """A spec from a TOML file, or a preset by name (paper, quick, smoke)."""
+    path = Path(path_or_preset)
+    if not path.suffix and (PRESETS / f"{path_or_preset}.toml").is_file():
+        path = PRESETS / f"{path_or_preset}.toml"
+    if not path.is_file():
+        presets = ", ".join(sorted(p.stem for p in PRESETS.glob("*.toml")))
+        raise ConfigError(f"{path_or_preset}: no such spec file or preset (presets: {presets})")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: unreadable spec ({err})") from None
+    return parse(text, str(path))

@@ -1,0 +1,80 @@
+"""Experiment specs: the grid a spec expands to, the presets, and clear errors for malformed specs."""
+
+from __future__ import annotations
+
+import pytest
+
+from orad.errors import ConfigError
+from orad.experiments import spec
+
+SMALL = """
+name = "t"
+[train]
+algos = ["td3bc", "cql"]
+datasets = ["hopper-medium-replay"]
+defenses = ["none", "critic", "actor"]
+training_attacks = ["default", "random"]
+lambdas = [0.5, 1]
+seeds = [0, 1]
+steps = 100
+[eval]
+attacks = ["clean", "random", "critic"]
+eps = [0.05, 0.1]
+episodes = 3
+"""
+
+
+def test_a_spec_expands_to_the_full_grid_with_stable_ids():
+    parsed = spec.parse(SMALL)
+    # per algorithm: none + 2 defenses x 2 attacks x 2 lambdas = 9 variants, x 2 seeds
+    assert len(parsed.jobs) == 2 * 9 * 2
+    defended = [j for j in parsed.jobs if j.defense == "critic" and j.training_attack == "critic"]
+    assert {j.lam for j in defended} == {0.5, 1.0}  # "default" is the critic attack for the critic defense
+    undefended = [j for j in parsed.jobs if j.defense == "none"]
+    assert all(j.training_attack == "" and j.lam == 0.0 for j in undefended) and len(undefended) == 4
+    assert len({j.key for j in parsed.jobs}) == len(parsed.jobs)
+    assert [j.key for j in spec.parse(SMALL).jobs] == [j.key for j in parsed.jobs]  # same spec, same ids
+    assert parsed.evaluations == (("clean", 0.0), ("random", 0.05), ("random", 0.1), ("critic", 0.05),
+                                  ("critic", 0.1))
+
+
+def test_presets_load_with_the_papers_shape():
+    paper = spec.load("paper")
+    table1 = [j for j in paper.jobs if j.defense == "none" and j.dataset.startswith("walker2d")]
+    assert {j.algo for j in table1} == {"td3bc", "cql", "bcq"}
+    defended = [j for j in paper.jobs if j.defense != "none"]
+    assert {j.algo for j in defended} == {"td3bc"} and {j.lam for j in defended} == {0.1, 0.5, 1.0, 5.0, 10.0}
+    # 3 algos x 3 walker datasets + TD3+BC's 9 datasets x (1 + 2 x 5) variants, minus TD3+BC's 3 shared
+    # undefended walker runs, all x 5 seeds
+    assert len(paper.jobs) == (9 + 9 * 11 - 3) * 5
+    assert all(j.steps == 500_000 for j in paper.jobs)
+    assert paper.evaluation.eps == (0.05,) and paper.evaluation.pgd_steps == 5
+    for name in ("quick", "smoke"):
+        assert spec.load(name).jobs
+
+
+@pytest.mark.parametrize("text, message", [
+    ("name = 1\n[train]\n[eval]", "name must be a non-empty string"),
+    ("[train\n", "not valid TOML"),
+    ("[eval]\nattacks=['clean']\nepisodes=1", "needs a [train] table"),
+    (SMALL.replace('algos = ["td3bc", "cql"]', 'algos = ["td3bc", "dqn"]'), "unknown algo 'dqn'; valid: td3bc, cql, bcq"),
+    (SMALL.replace('"random"]\nlambdas', '"robust_critic"]\nlambdas'), "unknown training_attack 'robust_critic'"),
+    (SMALL.replace("lambdas = [0.5, 1]", "lambdas = [-1]"), "lambdas must be non-negative"),
+    (SMALL.replace("seeds = [0, 1]", "seeds = [0, 0]"), "seeds has repeats"),
+    (SMALL.replace("seeds = [0, 1]", 'seeds = ["a"]'), "expected ints"),
+    (SMALL.replace("steps = 100", "steps = 0"), "steps must be a positive integer"),
+    (SMALL.replace("steps = 100", "steps = 101"), "steps must be even"),
+    (SMALL.replace("episodes = 3", "episodes = 3\nepisode = 4"), "unknown key(s) in [eval]: episode"),
+    (SMALL.replace("steps = 100", "steps = 100\nlr = 1"), "unknown key(s) in [train]: lr"),
+    (SMALL.replace('attacks = ["clean", "random", "critic"]', 'attacks = ["fgsm"]'), "unknown attack 'fgsm'"),
+    (SMALL.replace("eps = [0.05, 0.1]", "eps = []"), "[eps] must be a non-empty list"),
+])
+def test_malformed_specs_are_refused_naming_the_key(text, message):
+    with pytest.raises(ConfigError) as err:
+        spec.parse(text, "exp.toml")
+    assert message in str(err.value) and "exp.toml" in str(err.value)
+
+
+def test_unknown_file_names_the_presets(tmp_path):
+    with pytest.raises(ConfigError, match="presets: paper, quick, smoke"):
+        spec.load(str(tmp_path / "missing.toml"))
