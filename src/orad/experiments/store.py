@@ -1,0 +1,146 @@
+"""The results store: one SQLite file (WAL mode) holding every training run and evaluation of a sweep.
+
+Crash safety comes from SQLite's transactions: a row changes state only inside a committed transaction, so a
+runner killed at any moment leaves every row either as it was or fully updated. Workers claim jobs with
+`BEGIN IMMEDIATE` (one writer at a time), so two runners on one store never take the same job; a job whose
+worker died (its process is gone) is handed out again, and its training resumes from its own checkpoint.
+
+    runs   key (the job's hash) | spec | label | config (JSON) | seed | status pending/running/done/failed |
+           attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error
+    evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
+           wall_clock_s       -- one row per (run, attack, eps)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sqlite3
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from orad.errors import ConfigError
+from orad.experiments.spec import TrainJob
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    key TEXT PRIMARY KEY, spec TEXT NOT NULL, label TEXT NOT NULL, config TEXT NOT NULL, seed INTEGER NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
+    attempts INTEGER NOT NULL DEFAULT 0, worker TEXT, started REAL, finished REAL,
+    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT
+);
+CREATE TABLE IF NOT EXISTS evals (
+    run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
+    return_mean REAL NOT NULL, normalized_mean REAL NOT NULL, normalized TEXT NOT NULL, wall_clock_s REAL,
+    PRIMARY KEY (run_key, attack, eps)
+);
+"""
+
+
+def this_worker() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _alive(worker: str | None) -> bool:
+    """Whether a worker of this host is still running (workers of other hosts are assumed alive)."""
+    if not worker or ":" not in worker:
+        return False
+    host, pid = worker.rsplit(":", 1)
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(int(pid), 0)
+    except (ProcessLookupError, ValueError):
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class Store:
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, timeout=60, isolation_level=None)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.executescript(SCHEMA)
+        except (sqlite3.DatabaseError, OSError) as err:
+            raise ConfigError(f"{self.path}: not a usable results store ({err})") from None
+        self._db.row_factory = sqlite3.Row
+
+    def close(self) -> None:
+        self._db.close()
+
+    def _transaction(self):
+        store = self
+
+        class _Tx:
+            def __enter__(self):
+                store._db.execute("BEGIN IMMEDIATE")
+                return store._db
+
+            def __exit__(self, kind, value, tb):
+                store._db.execute("COMMIT" if kind is None else "ROLLBACK")
+                return False
+
+        return _Tx()
+
+    def add_jobs(self, spec_name: str, jobs: list[TrainJob]) -> int:
+        """Insert jobs not yet in the store (as pending); returns how many were new."""
+        with self._transaction() as db:
+            before = db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+            db.executemany(
+                "INSERT OR IGNORE INTO runs (key, spec, label, config, seed, status) VALUES (?, ?, ?, ?, ?, 'pending')",
+                [(j.key, spec_name, j.label, json.dumps(asdict(j), sort_keys=True), j.seed) for j in jobs],
+            )
+            return db.execute("SELECT COUNT(*) FROM runs").fetchone()[0] - before
+
+    def claim(self, worker: str | None = None, keys: list[str] | None = None) -> TrainJob | None:
+        """Mark one pending job (or one whose worker died) as running for `worker`; None when none is left."""
+        worker = worker or this_worker()
+        with self._transaction() as db:
+            rows = db.execute("SELECT key, config, status, worker FROM runs WHERE status IN ('pending', 'running') "
+                              "ORDER BY rowid").fetchall()
+            for row in rows:
+                if keys is not None and row["key"] not in keys:
+                    continue
+                if row["status"] == "running" and _alive(row["worker"]):
+                    continue
+                db.execute("UPDATE runs SET status='running', worker=?, started=?, attempts=attempts+1 WHERE key=?",
+                           (worker, time.time(), row["key"]))
+                return TrainJob(**json.loads(row["config"]))
+        return None
+
+    def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str) -> None:
+        with self._transaction() as db:
+            db.execute("UPDATE runs SET status='done', finished=?, wall_clock_s=?, updates_per_s=?, run_dir=?, "
+                       "error=NULL WHERE key=?", (time.time(), wall_clock_s, updates_per_s, run_dir, key))
+
+    def fail(self, key: str, error: str) -> None:
+        with self._transaction() as db:
+            db.execute("UPDATE runs SET status='failed', finished=?, error=? WHERE key=?", (time.time(), error, key))
+
+    def record_eval(self, key: str, attack: str, eps: float, episodes: int, return_mean: float,
+                    normalized: list[float], wall_clock_s: float) -> None:
+        with self._transaction() as db:
+            db.execute("INSERT OR REPLACE INTO evals VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                       (key, attack, eps, episodes, return_mean, sum(normalized) / len(normalized),
+                        json.dumps(normalized), wall_clock_s))
+
+    def has_eval(self, key: str, attack: str, eps: float) -> bool:
+        return self._db.execute("SELECT 1 FROM evals WHERE run_key=? AND attack=? AND eps=?",
+                                (key, attack, eps)).fetchone() is not None
+
+    def counts(self) -> dict[str, int]:
+        rows = self._db.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall()
+        return {status: 0 for status in ("pending", "running", "done", "failed")} | {r[0]: r[1] for r in rows}
+
+    def runs(self) -> list[dict]:
+        return [dict(r) for r in self._db.execute("SELECT * FROM runs ORDER BY rowid")]
+
+    def evals(self) -> list[dict]:
+        return [dict(r) for r in self._db.execute("SELECT * FROM evals ORDER BY run_key, attack, eps")]

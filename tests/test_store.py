@@ -1,0 +1,101 @@
+"""The results store on a real SQLite file: concurrent claims, SIGKILLed workers, restarts, bad files."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from orad.errors import ConfigError
+from orad.experiments import spec
+from orad.experiments.store import Store
+
+SPEC = spec.parse("""
+[train]
+algos = ["td3bc"]
+datasets = ["hopper-medium-replay"]
+defenses = ["none", "actor"]
+training_attacks = ["default"]
+lambdas = [0.1, 1, 10]
+seeds = [0, 1, 2, 3, 4]
+steps = 100
+[eval]
+attacks = ["clean"]
+episodes = 1
+""")
+
+CLAIMER = textwrap.dedent("""
+    import sys, time
+    from orad.experiments.store import Store
+    store = Store(sys.argv[1])
+    while (job := store.claim()) is not None:
+        print(job.key, flush=True)
+        time.sleep(float(sys.argv[2]))
+        store.finish(job.key, 1.0, 1.0, "nowhere")
+""")
+
+
+def test_jobs_are_added_once_and_counted(tmp_path):
+    store = Store(tmp_path / "results.sqlite")
+    assert store.add_jobs("t", list(SPEC.jobs)) == len(SPEC.jobs) == 20
+    assert store.add_jobs("t", list(SPEC.jobs)) == 0  # the same spec again: nothing new
+    assert store.counts() == {"pending": 20, "running": 0, "done": 0, "failed": 0}
+    assert store._db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+
+
+def test_two_workers_on_one_store_never_take_the_same_job(tmp_path):
+    path = tmp_path / "results.sqlite"
+    Store(path).add_jobs("t", list(SPEC.jobs))
+    workers = [subprocess.Popen([sys.executable, "-c", CLAIMER, str(path), "0.01"], stdout=subprocess.PIPE, text=True)
+               for _ in range(2)]
+    claimed = [w.communicate(timeout=120)[0].split() for w in workers]
+    assert all(w.returncode == 0 for w in workers)
+    assert not set(claimed[0]) & set(claimed[1])
+    assert sorted(claimed[0] + claimed[1]) == sorted(j.key for j in SPEC.jobs)
+    assert Store(path).counts()["done"] == 20
+
+
+def test_a_killed_workers_job_is_handed_out_again(tmp_path):
+    path = tmp_path / "results.sqlite"
+    store = Store(path)
+    store.add_jobs("t", list(SPEC.jobs))
+    worker = subprocess.Popen([sys.executable, "-c", CLAIMER, str(path), "60"], stdout=subprocess.PIPE, text=True)
+    first = worker.stdout.readline().strip()  # it claimed a job and is "training" it
+    assert store.claim(worker="other:1", keys=[first]) is None  # a live worker keeps its job
+    assert all(r["status"] != "running" or r["key"] == first for r in store.runs())
+    worker.send_signal(signal.SIGKILL)
+    worker.wait(timeout=30)
+    time.sleep(0.1)
+    again = store.claim(keys=[first])
+    assert again is not None and again.key == first
+    row = next(r for r in store.runs() if r["key"] == first)
+    assert row["attempts"] == 2 and row["status"] == "running"
+
+
+def test_a_running_job_of_a_live_worker_is_not_taken(tmp_path):
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs[:1]))
+    assert store.claim() is not None  # this process: alive
+    assert store.claim() is None
+
+
+def test_evaluations_are_recorded_once_per_attack_and_eps(tmp_path):
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs[:1]))
+    key = store.claim().key
+    store.record_eval(key, "clean", 0.0, 2, 1000.0, [30.0, 32.0], 1.5)
+    store.record_eval(key, "clean", 0.0, 2, 1000.0, [30.0, 32.0], 1.5)
+    assert store.has_eval(key, "clean", 0.0) and not store.has_eval(key, "critic", 0.05)
+    (row,) = store.evals()
+    assert row["normalized_mean"] == 31.0
+
+
+def test_a_file_that_is_not_a_store_is_refused(tmp_path):
+    bad = tmp_path / "results.sqlite"
+    bad.write_bytes(b"this is not sqlite" * 100)
+    with pytest.raises(ConfigError, match="not a usable results store"):
+        Store(bad)
