@@ -306,6 +306,25 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from orad.experiments import spec as spec_module
+    from orad.experiments.runner import run_sweep
+
+    spec = spec_module.load(args.spec)
+    if args.workers is not None and args.workers <= 0:
+        from orad.errors import ConfigError
+
+        raise ConfigError(f"--workers must be a positive integer (got {args.workers})")
+    store = Path(args.store) if args.store else Path("runs") / "sweeps" / spec.name / "results.sqlite"
+    counts = run_sweep(spec, store, workers=args.workers, log=_log(args))
+    if args.json:
+        _print_json({"spec": spec.name, "store": str(store), **counts})
+    else:
+        print(f"sweep {spec.name}: {counts['done']} done, {counts['failed']} failed, {counts['pending']} pending; "
+              f"store {store}")
+    return 0 if counts["failed"] == 0 and counts["pending"] == 0 else 1
+
+
 def cmd_eval(args) -> int:
     from orad import fileio
     from orad.evaluation import evaluate
@@ -493,6 +512,23 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     train.set_defaults(func=cmd_train)
+
+    sweep = commands.add_parser(
+        "sweep", help="run a grid of training runs and evaluations into a results store (resumable)",
+        description="Expand an experiment spec (a TOML file, or a preset: paper, quick, smoke) into its training "
+        "runs, train and evaluate each with one pinned worker process per core, and record everything in a "
+        "SQLite results store. Killing the sweep loses at most the runs in flight; the same command again "
+        "resumes and skips finished runs.",
+        epilog="examples:\n  orad sweep smoke\n  orad sweep my_grid.toml --store runs/grid/results.sqlite --workers 2",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sweep.add_argument("spec", help="a spec file (.toml) or a preset name (paper, quick, smoke)")
+    sweep.add_argument("--store", default=None, help="results store (default: runs/sweeps/NAME/results.sqlite); "
+                       "run directories go into runs/ beside it")
+    sweep.add_argument("--workers", type=int, default=None, help="worker processes, one per core (default: all cores)")
+    sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
+    sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    sweep.set_defaults(func=cmd_sweep)
 
     evaluation = commands.add_parser(
         "eval", help="evaluate a trained run in its environment",

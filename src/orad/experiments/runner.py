@@ -1,0 +1,141 @@
+"""Run a sweep: every job of a spec trained and evaluated, recorded in the results store, resumable.
+
+`run_sweep(spec, store_path, workers=N)` adds the spec's jobs to the store, builds the datasets they name
+(once, before any worker starts), then starts N worker processes, one per core, each pinned to its core with
+a single-threaded XLA (on a compute-bound CPU that beats one process using every core). A worker claims a
+job, trains it into `runs/<job key>/` next to the store (a killed job resumes from its checkpoint), evaluates
+it under every (attack, eps) of the spec (each stored as it completes, skipped when already stored), and
+marks it done. Killing the sweep loses at most the work in flight; the same command again picks up there.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import time
+import traceback
+from pathlib import Path
+
+from orad.errors import OradError
+from orad.experiments.spec import ExperimentSpec, TrainJob
+from orad.experiments.store import Store
+
+SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+
+
+def runs_dir(store_path: Path) -> Path:
+    return Path(store_path).parent / "runs"
+
+
+def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: Path) -> None:
+    """Train `job` (or resume it) and store each evaluation of the spec; raises on failure."""
+    from orad.attacks import AttackConfig
+    from orad.defenses import DefenseConfig
+    from orad.evaluation import evaluate
+    from orad.policy import load_policy
+    from orad.training import TrainConfig, train
+
+    out = runs_dir(store_path) / job.key
+    every = min(10_000, job.steps)
+    config = TrainConfig(dataset=job.dataset, algo=job.algo, steps=job.steps, seeds=(job.seed,),
+                         checkpoint_every=every, log_every=min(1_000, every),
+                         defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam))
+    result = train(config, out, progress=False, log=lambda _: None)
+    policy = load_policy(out)
+    settings = spec.evaluation
+    robust = None
+    for attack, eps in spec.evaluations:
+        if store.has_eval(job.key, attack, eps):
+            continue
+        if attack == "robust_critic" and robust is None:
+            from orad.robust_critic import RobustCriticConfig, robust_critic_params, robust_q
+
+            rc_config = RobustCriticConfig()
+            robust = (robust_q(rc_config), robust_critic_params(policy, out, rc_config)[0])
+        started = time.perf_counter()
+        evaluation = evaluate(policy, episodes=settings.episodes, attack=attack, robust_critic=robust,
+                              attack_config=AttackConfig(eps=eps, steps=settings.pgd_steps,
+                                                         step_size=settings.step_size))
+        store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
+                          evaluation.normalized.ravel().tolist(), time.perf_counter() - started)
+    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out))
+
+
+def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None) -> None:
+    """One worker process: pinned to `cpu`, single-threaded XLA, claims jobs until none is left."""
+    _die_with_parent()
+    if cpu is not None:
+        os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except (AttributeError, OSError):
+            pass  # not Linux, or the CPU is not ours: run unpinned
+    store = Store(store_path)
+    while (job := store.claim()) is not None:
+        try:
+            execute_job(job, spec, store, Path(store_path))
+        except OradError as err:
+            store.fail(job.key, str(err))
+        except Exception:  # a bug or a crash in one job must not stop the sweep; the store keeps the trace
+            store.fail(job.key, traceback.format_exc(limit=5))
+
+
+def _die_with_parent() -> None:
+    """On Linux, have the kernel kill this worker when the sweep process dies (even by SIGKILL), so a killed
+    sweep leaves no orphan working on its jobs; its jobs are handed out again when the sweep restarts."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _progress_line(counts: dict, started: float, done_at_start: int, total: int) -> str:
+    done = counts["done"]
+    rate = (done - done_at_start) / max(time.time() - started, 1e-9)
+    left = total - done - counts["failed"]
+    eta = f", ETA {left / rate / 60:.1f} min" if rate > 0 and left > 0 else ""
+    return (f"sweep: {done}/{total} done, {counts['running']} running, {counts['failed']} failed, "
+            f"{counts['pending']} pending{eta}")
+
+
+def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
+              log=print, poll_s: float = 2.0) -> dict[str, int]:
+    """Run (or resume) `spec` into the store at `store_path` with `workers` pinned local processes."""
+    from orad.data.registry import BUILDERS, ensure_built
+
+    store_path = Path(store_path)
+    store = Store(store_path)
+    added = store.add_jobs(spec.name, list(spec.jobs))
+    total = len(spec.jobs)
+    log(f"sweep {spec.name}: {total} runs x {len(spec.evaluations)} evaluations, store {store_path} "
+        f"({added} new, {total - added} already there)")
+    for dataset in dict.fromkeys(j.dataset for j in spec.jobs):
+        if dataset in BUILDERS:  # a path is read by each worker as it is
+            ensure_built(dataset, log=log)
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    workers = workers or len(cpus)
+    context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
+    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)]), daemon=True)
+                 for i in range(workers)]
+    started, done_at_start = time.time(), store.counts()["done"]
+    for process in processes:
+        process.start()
+    last = ""
+    try:
+        while any(p.is_alive() for p in processes):
+            line = _progress_line(store.counts(), started, done_at_start, total)
+            if line != last:
+                log(line)
+                last = line
+            time.sleep(poll_s)
+    finally:
+        for process in processes:
+            if process.is_alive():
+                process.terminate()
+            process.join()
+    counts = store.counts()
+    log(_progress_line(counts, started, done_at_start, total))
+    return counts

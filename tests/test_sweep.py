@@ -1,0 +1,81 @@
+"""A real local sweep: pinned worker processes, a real SQLite store, SIGKILL of the whole sweep, restart."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import run_cli
+
+pytestmark = pytest.mark.slow
+
+SPEC = """
+name = "tiny"
+[train]
+algos = ["td3bc"]
+datasets = ["{dataset}"]
+defenses = ["none", "actor"]
+training_attacks = ["default"]
+lambdas = [1.0]
+seeds = [0, 1]
+steps = 400
+[eval]
+attacks = ["clean", "random"]
+eps = [0.05]
+episodes = 1
+"""
+
+
+def _done(store) -> int:
+    try:
+        with sqlite3.connect(store, timeout=5) as db:
+            return db.execute("SELECT COUNT(*) FROM runs WHERE status='done'").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(small_dataset_path, tmp_path):
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(SPEC.format(dataset=small_dataset_path))
+    store = tmp_path / "sweep" / "results.sqlite"
+    cmd = [sys.executable, "-m", "orad.cli", "sweep", str(spec), "--store", str(store), "--workers", "2"]
+    sweep = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    deadline = time.time() + 240
+    while _done(store) < 1 and time.time() < deadline and sweep.poll() is None:
+        time.sleep(0.5)
+    assert sweep.poll() is None, "the sweep finished before it could be killed"
+    os.killpg(sweep.pid, signal.SIGKILL)  # the sweep and its workers, mid-way
+    sweep.wait(timeout=30)
+    killed_at = _done(store)
+    assert 1 <= killed_at < 4
+
+    done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "2", "--json", timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["done"] == 4
+    assert "already there" in done.stderr and "sweep: 4/4 done" in done.stderr
+    with sqlite3.connect(store) as db:
+        runs = db.execute("SELECT key, status, attempts, run_dir FROM runs").fetchall()
+        evals = db.execute("SELECT run_key, attack, eps FROM evals").fetchall()
+    assert len(runs) == 4 and all(status == "done" for _, status, _, _ in runs)
+    assert sorted(attempts for _, _, attempts, _ in runs)[-1] >= 1
+    assert len(evals) == len(set(evals)) == 4 * 2  # clean + random@0.05 for each run, exactly once
+    assert {r[0] for r in runs} == {e[0] for e in evals}
+    for _, _, _, run_dir in runs:
+        assert os.path.isfile(os.path.join(run_dir, "policy.msgpack"))
+
+    again = run_cli("sweep", str(spec), "--store", str(store), "--json", timeout=300)
+    assert again.returncode == 0 and json.loads(again.stdout)["done"] == 4  # nothing left to do
+
+
+def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[train]\nalgos = ["td3bc"]\n[eval]\n')
+    done = run_cli("sweep", str(bad), "--store", str(tmp_path / "s.sqlite"))
+    assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
