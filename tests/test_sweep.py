@@ -73,6 +73,24 @@ def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(sma
     again = run_cli("sweep", str(spec), "--store", str(store), "--json", timeout=300)
     assert again.returncode == 0 and json.loads(again.stdout)["done"] == 4  # nothing left to do
 
+    # The report, from the store alone: IQM of the stored scores, one row per method.
+    report = run_cli("report", str(store), "--out", str(tmp_path / "report"), "--reps", "500")
+    assert report.returncode == 0, report.stderr
+    summary = json.loads((tmp_path / "report" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"TD3+BC", "TD3+BC + actor defense (actor)"}
+    with sqlite3.connect(store) as db:
+        clean = [v for (v,) in db.execute(
+            "SELECT normalized_mean FROM evals JOIN runs ON runs.key = evals.run_key "
+            "WHERE attack='clean' AND config LIKE '%\"defense\": \"none\"%'")]
+    from scipy import stats as scipy_stats
+
+    iqm = summary["methods"]["TD3+BC"]["aggregate"]["clean"]["iqm"]["value"]
+    assert iqm == pytest.approx(scipy_stats.trim_mean(clean, 0.25))
+    table = (tmp_path / "report" / "table1.md").read_text()
+    assert "| TD3+BC |" in table and "random@0.05" in table
+    assert (tmp_path / "report" / "aggregate.png").stat().st_size > 1000
+    assert "\\begin{tabular}" in (tmp_path / "report" / "table1.tex").read_text()
+
 
 def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
     bad = tmp_path / "bad.toml"

@@ -325,6 +325,14 @@ def cmd_sweep(args) -> int:
     return 0 if counts["failed"] == 0 and counts["pending"] == 0 else 1
 
 
+def cmd_report(args) -> int:
+    from orad.report import write_report
+
+    out = write_report(args.store, args.out, select=args.select, reps=args.reps)
+    print(f"report written to {out}: table1.md, table1.tex, per_task.md, aggregate.png, summary.json")
+    return 0
+
+
 def cmd_eval(args) -> int:
     from orad import fileio
     from orad.evaluation import evaluate
@@ -529,6 +537,22 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sweep.set_defaults(func=cmd_sweep)
+
+    report = commands.add_parser(
+        "report", help="tables and figures of a results store (Markdown, LaTeX, PNG)",
+        description="Aggregate a sweep's results store into the paper's tables and figures: IQM per method under "
+        "clean and each attack with 95% stratified-bootstrap CIs and % change (table1.md/.tex), mean and std per "
+        "dataset (per_task.md), an aggregate figure (aggregate.png) and every number (summary.json). The report "
+        "is regenerated from the store alone.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    report.add_argument("store", help="a results store (results.sqlite of `orad sweep`)")
+    report.add_argument("--out", required=True, help="folder for the report")
+    report.add_argument("--select", default="paper", choices=("paper", "first-seed"),
+                        help="lambda selection: paper (best under attack, optimistic) or first-seed (chosen on "
+                        "seed 0, reported on the other seeds)")
+    report.add_argument("--reps", type=int, default=10_000, help="bootstrap resamples (rliable's default is 50000)")
+    report.set_defaults(func=cmd_report)
 
     evaluation = commands.add_parser(
         "eval", help="evaluate a trained run in its environment",
