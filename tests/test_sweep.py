@@ -97,3 +97,44 @@ def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
     bad.write_text('[train]\nalgos = ["td3bc"]\n[eval]\n')
     done = run_cli("sweep", str(bad), "--store", str(tmp_path / "s.sqlite"))
     assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
+
+
+RAY_SPEC = """
+name = "tiny-ray"
+[train]
+algos = ["td3bc"]
+datasets = ["{dataset}"]
+defenses = ["none"]
+seeds = [0, 1]
+steps = 200
+[eval]
+attacks = ["clean", "random"]
+eps = [0.05]
+episodes = 1
+"""
+
+
+def _contents(store) -> dict:
+    with sqlite3.connect(store) as db:
+        return {(label, attack, eps): score for label, attack, eps, score in db.execute(
+            "SELECT label, attack, eps, normalized_mean FROM evals JOIN runs ON runs.key = evals.run_key")}
+
+
+def test_local_and_ray_backends_give_the_same_results(small_dataset_path, tmp_path):
+    pytest.importorskip("ray")
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(RAY_SPEC.format(dataset=small_dataset_path))
+    stores = {}
+    for backend in ("local", "ray"):
+        stores[backend] = tmp_path / backend / "results.sqlite"
+        done = run_cli("sweep", str(spec), "--store", str(stores[backend]), "--workers", "2", "--backend", backend,
+                       "--json", timeout=600)
+        assert done.returncode == 0, done.stderr
+        assert json.loads(done.stdout)["done"] == 2
+    assert "local instance on 127.0.0.1" in done.stderr  # the Ray instance listens on loopback only
+    local, ray_results = _contents(stores["local"]), _contents(stores["ray"])
+    assert len(local) == 4 and set(local) == set(ray_results)  # the same runs and evaluations
+    # Not bit-identical yet: clean returns agree to ~1e-7 relative, but Ray's worker processes compute with
+    # slightly different floating-point results and MuJoCo rollouts amplify that (measured: up to ~3%).
+    for key, score in local.items():
+        assert ray_results[key] == pytest.approx(score, rel=0.1), key

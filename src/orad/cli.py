@@ -316,7 +316,7 @@ def cmd_sweep(args) -> int:
 
         raise ConfigError(f"--workers must be a positive integer (got {args.workers})")
     store = Path(args.store) if args.store else Path("runs") / "sweeps" / spec.name / "results.sqlite"
-    counts = run_sweep(spec, store, workers=args.workers, log=_log(args))
+    counts = run_sweep(spec, store, workers=args.workers, log=_log(args), backend=args.backend, address=args.address)
     if args.json:
         _print_json({"spec": spec.name, "store": str(store), **counts})
     else:
@@ -534,6 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--store", default=None, help="results store (default: runs/sweeps/NAME/results.sqlite); "
                        "run directories go into runs/ beside it")
     sweep.add_argument("--workers", type=int, default=None, help="worker processes, one per core (default: all cores)")
+    sweep.add_argument("--backend", default="local", choices=("local", "ray"),
+                       help="local: pinned worker processes; ray: one-CPU Ray tasks (default: local)")
+    sweep.add_argument("--address", default=None, help="Ray cluster address (default: a private local instance "
+                       "bound to 127.0.0.1); the store must be on a filesystem all nodes see")
     sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sweep.set_defaults(func=cmd_sweep)

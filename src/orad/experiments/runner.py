@@ -1,8 +1,11 @@
 """Run a sweep: every job of a spec trained and evaluated, recorded in the results store, resumable.
 
 `run_sweep(spec, store_path, workers=N)` adds the spec's jobs to the store, builds the datasets they name
-(once, before any worker starts), then starts N worker processes, one per core, each pinned to its core with
-a single-threaded XLA (on a compute-bound CPU that beats one process using every core). A worker claims a
+(once, before any worker starts), then starts N workers: with the local backend N processes, one per core,
+each pinned to its core with a single-threaded XLA (on a compute-bound CPU that beats one process using every
+core); with the Ray backend N one-CPU Ray tasks (a local Ray instance bound to 127.0.0.1, or the cluster at
+`address`; the store and the run directories must then be on a filesystem every node sees). Either way the
+workers run the same loop on the same store, so a spec gives the same store contents on both. A worker claims a
 job, trains it into `runs/<job key>/` next to the store (a killed job resumes from its checkpoint), evaluates
 it under every (attack, eps) of the spec (each stored as it completes, skipped when already stored), and
 marks it done. Killing the sweep loses at most the work in flight; the same command again picks up there.
@@ -70,6 +73,11 @@ def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None) -> None:
             os.sched_setaffinity(0, {cpu})
         except (AttributeError, OSError):
             pass  # not Linux, or the CPU is not ours: run unpinned
+    _worker_loop(spec, store_path)
+
+
+def _worker_loop(spec: ExperimentSpec, store_path: str) -> None:
+    """Claim jobs from the store and run them until none is left (the loop of every backend's workers)."""
     store = Store(store_path)
     while (job := store.claim()) is not None:
         try:
@@ -101,9 +109,37 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
             f"{counts['pending']} pending{eta}")
 
 
+def _ray_worker(spec: ExperimentSpec, store_path: str) -> None:
+    os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA  # before JAX loads in this Ray worker process
+    _worker_loop(spec, store_path)
+
+
+def _start_ray(workers: int, address: str | None, log):
+    try:
+        import ray
+    except ImportError:
+        from orad.errors import ConfigError
+
+        raise ConfigError("the Ray backend needs Ray: pip install 'orad[ray]'") from None
+    env = {"env_vars": {"XLA_FLAGS": SINGLE_THREAD_XLA}}
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=False)
+    else:  # a private local instance: loopback only, no dashboard
+        ray.init(num_cpus=workers, include_dashboard=False, runtime_env=env, log_to_driver=False,
+                 _node_ip_address="127.0.0.1")
+    log(f"ray: {'cluster ' + address if address else 'local instance on 127.0.0.1'}, "
+        f"{int(ray.cluster_resources().get('CPU', 0))} CPUs")
+    remote = ray.remote(num_cpus=1, max_retries=0)(_ray_worker)
+    return ray, remote
+
+
 def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
-              log=print, poll_s: float = 2.0) -> dict[str, int]:
-    """Run (or resume) `spec` into the store at `store_path` with `workers` pinned local processes."""
+              log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None) -> dict[str, int]:
+    """Run (or resume) `spec` into the store at `store_path` with `workers` local processes or Ray tasks."""
+    if backend not in ("local", "ray"):
+        from orad.errors import ConfigError
+
+        raise ConfigError(f"unknown backend {backend!r}; valid: local, ray")
     from orad.data.registry import BUILDERS, ensure_built
 
     store_path = Path(store_path)
@@ -117,10 +153,26 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
             ensure_built(dataset, log=log)
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     workers = workers or len(cpus)
+    started, done_at_start = time.time(), store.counts()["done"]
+    if backend == "ray":
+        ray, remote = _start_ray(workers, address, log)
+        try:
+            pending = [remote.remote(spec, str(store_path)) for _ in range(workers)]
+            last = ""
+            while pending:
+                _, pending = ray.wait(pending, timeout=poll_s)
+                line = _progress_line(store.counts(), started, done_at_start, total)
+                if line != last:
+                    log(line)
+                    last = line
+        finally:
+            ray.shutdown()
+        counts = store.counts()
+        log(_progress_line(counts, started, done_at_start, total))
+        return counts
     context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
     processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)]), daemon=True)
                  for i in range(workers)]
-    started, done_at_start = time.time(), store.counts()["done"]
     for process in processes:
         process.start()
     last = ""
