@@ -134,7 +134,4 @@ def test_local_and_ray_backends_give_the_same_results(small_dataset_path, tmp_pa
     assert "local instance on 127.0.0.1" in done.stderr  # the Ray instance listens on loopback only
     local, ray_results = _contents(stores["local"]), _contents(stores["ray"])
     assert len(local) == 4 and set(local) == set(ray_results)  # the same runs and evaluations
-    # Not bit-identical yet: clean returns agree to ~1e-7 relative, but Ray's worker processes compute with
-    # slightly different floating-point results and MuJoCo rollouts amplify that (measured: up to ~3%).
-    for key, score in local.items():
-        assert ray_results[key] == pytest.approx(score, rel=0.1), key
+    assert local == ray_results  # and the same numbers, bit for bit

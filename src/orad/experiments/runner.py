@@ -109,8 +109,15 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
             f"{counts['pending']} pending{eta}")
 
 
-def _ray_worker(spec: ExperimentSpec, store_path: str) -> None:
-    os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA  # before JAX loads in this Ray worker process
+def _ray_worker(spec: ExperimentSpec, store_path: str, index: int) -> None:
+    """A Ray task: pinned like a local worker (to core `index` of its node), so that XLA partitions its work
+    the same way and both backends compute the same numbers."""
+    os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpus[index % len(cpus)]})
+    except (AttributeError, OSError):
+        pass
     _worker_loop(spec, store_path)
 
 
@@ -157,7 +164,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     if backend == "ray":
         ray, remote = _start_ray(workers, address, log)
         try:
-            pending = [remote.remote(spec, str(store_path)) for _ in range(workers)]
+            pending = [remote.remote(spec, str(store_path), i) for i in range(workers)]
             last = ""
             while pending:
                 _, pending = ray.wait(pending, timeout=poll_s)
