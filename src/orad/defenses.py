@@ -141,3 +141,13 @@ def actor_terms(defense: Defense, net_fn, obs, perturbed, data_action, action_of
     pi_perturbed = action_of(jax.tree.map(lambda x: x[obs.shape[0]:], out))
     target = data_action if defense.actor_target == "data" else action_of(out_clean)
     return out_clean, defense.lam * ((pi_perturbed - target) ** 2).mean()
+
+
+def update_metrics(defense: Defense, critic_steps: list[dict], actor_step: dict) -> dict:
+    """One update's metrics: critic-step metrics averaged, the actor step's as they are, and the active
+    defense's penalty (from `critic_penalty` / `actor_penalty`) as `defense_penalty`."""
+    metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_steps])) for k in critic_steps[0]}
+    metrics.update(actor_step)
+    critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
+    metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
+    return metrics

@@ -261,11 +261,7 @@ def update(config: BCQConfig, state: BCQState, data: replay.Transition,
     perturbed = defenses.actor_perturbation(defense, state, batch.obs, attack_key)  # one s~ for G and xi
     state, vae_loss = _vae_step(config, state, batch, vae_key, defense, perturbed)
     state, actor_metrics = _actor_step(config, state, batch, actor_key, defense, perturbed)
-    metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_metrics])) for k in critic_metrics[0]}
-    metrics.update(actor_metrics, vae_loss=vae_loss)
-    critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
-    metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
-    return state, metrics
+    return state, defenses.update_metrics(defense, critic_metrics, {**actor_metrics, "vae_loss": vae_loss})
 
 
 def steps_per_update(config: BCQConfig) -> int:

@@ -209,11 +209,8 @@ def update(config: CQLConfig, state: CQLState, data: replay.Transition,
         state, metrics = _critic_step(config, state, batch, step_keys[i], defense)
         critic_metrics.append(metrics)
     state, actor_metrics = _actor_step(config, state, batch, step_keys[n], defense)
-    metrics = {k: jnp.mean(jnp.stack([m[k] for m in critic_metrics])) for k in critic_metrics[0]}
-    metrics.update(actor_metrics)
+    metrics = defenses.update_metrics(defense, critic_metrics, actor_metrics)
     metrics["cql_alpha"] = jnp.exp(state.log_cql_alpha)
-    critic_penalty, actor_penalty = metrics.pop("critic_penalty"), metrics.pop("actor_penalty")
-    metrics["defense_penalty"] = critic_penalty if defense.kind == "critic" else actor_penalty
     return state, metrics
 
 
