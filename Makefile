@@ -14,18 +14,16 @@ $(STAMP): pyproject.toml requirements.lock
 	$(BIN)/python -m pip install --quiet -c requirements.lock -e '.[test]'
 	touch $(STAMP)
 
-# The main job on the embedded default: build hopper-medium-replay from the committed zoo (D4RL protocol on
-# Hopper-v5), train TD3+BC with and without the actor defense (2 seeds each), evaluate, then attack both with
-# the random, critic and actor attacks at two radii; each step prints a result table.
+# The main job on the embedded default, the `smoke` preset end to end: build hopper-medium-replay from the
+# committed zoo (D4RL protocol on Hopper-v5), train TD3+BC without and with each defense (2 seeds, 10k steps,
+# one pinned worker per core), attack every run (random, critic, actor at eps 0.05 and 0.1), then write the
+# report. Resumable: run it again after an interruption and it skips what is done.
+DEMO := runs/demo
 demo: $(STAMP)
-	$(BIN)/orad data build hopper-medium-replay
-	$(BIN)/orad train --dataset hopper-medium-replay --steps 10000 --seeds 0,1 --out runs/demo/td3bc
-	$(BIN)/orad train --dataset hopper-medium-replay --steps 10000 --seeds 0,1 --defense actor --lam 1 \
-		--out runs/demo/td3bc-actor-defense
-	$(BIN)/orad eval runs/demo/td3bc --episodes 10
-	$(BIN)/orad attack runs/demo/td3bc --attacks clean,random,critic,actor --eps 0.05,0.2 --step-size 0.04 --episodes 5
-	$(BIN)/orad attack runs/demo/td3bc-actor-defense --attacks clean,random,critic,actor --eps 0.05,0.2 \
-		--step-size 0.04 --episodes 5
+	$(BIN)/orad sweep smoke --store $(DEMO)/results.sqlite
+	$(BIN)/orad report $(DEMO)/results.sqlite --out $(DEMO)/report
+	@cat $(DEMO)/report/table1.md
+	@echo; echo "report: $(DEMO)/report (tables *.md, *.tex; figures *.png; every number in summary.json)"
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -31,12 +31,12 @@ def small_dataset_path(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory, small_dataset_path) -> Path:
-    """TD3+BC trained for 2000 steps on two seeds (one vmapped program)."""
+    """TD3+BC trained for 2000 steps on two seeds (one vmapped program), with a 2-point learning curve."""
     import orad
 
     out = tmp_path_factory.mktemp("runs") / "td3bc"
     config = orad.TrainConfig(dataset=str(small_dataset_path), steps=2000, seeds=(0, 1), log_every=500,
-                              checkpoint_every=1000)
+                              checkpoint_every=1000, eval_every=1000, eval_episodes=2)
     orad.train(config, out, progress=False, log=lambda _: None)
     return out
 

@@ -36,6 +36,11 @@ def test_a_spec_expands_to_the_full_grid_with_stable_ids():
     assert [j.key for j in spec.parse(SMALL).jobs] == [j.key for j in parsed.jobs]  # same spec, same ids
     assert parsed.evaluations == (("clean", 0.0), ("random", 0.05), ("random", 0.1), ("critic", 0.05),
                                   ("critic", 0.1))
+    # the PGD step scales with the radius unless a spec fixes it (the paper: 0.01 at eps 0.05)
+    assert parsed.evaluation.step_size_at(0.05) == pytest.approx(0.01)
+    assert parsed.evaluation.step_size_at(0.1) == pytest.approx(0.02)
+    fixed = spec.parse(SMALL.replace("episodes = 3", "episodes = 3\nstep_size = 0.01"))
+    assert fixed.evaluation.step_size_at(0.1) == 0.01
 
 
 def test_presets_load_with_the_papers_shape():
@@ -68,6 +73,9 @@ def test_presets_load_with_the_papers_shape():
     (SMALL.replace("steps = 100", "steps = 100\nlr = 1"), "unknown key(s) in [train]: lr"),
     (SMALL.replace('attacks = ["clean", "random", "critic"]', 'attacks = ["fgsm"]'), "unknown attack 'fgsm'"),
     (SMALL.replace("eps = [0.05, 0.1]", "eps = []"), "[eps] must be a non-empty list"),
+    (SMALL.replace("episodes = 3", "episodes = 3\nstep_size = 'big'"), "step_size must be a non-negative number"),
+    (SMALL.replace("episodes = 3", "episodes = 3\ncurve_every = 1500"), "curve_every must be a multiple of 1000"),
+    (SMALL.replace("episodes = 3", "episodes = 3\ncurve_episodes = 0"), "curve_episodes must be a positive"),
 ])
 def test_malformed_specs_are_refused_naming_the_key(text, message):
     with pytest.raises(ConfigError) as err:

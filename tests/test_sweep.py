@@ -30,6 +30,8 @@ steps = 400
 attacks = ["clean", "random"]
 eps = [0.05]
 episodes = 1
+curve_every = 1000
+curve_episodes = 1
 """
 
 
@@ -69,6 +71,9 @@ def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(sma
     assert {r[0] for r in runs} == {e[0] for e in evals}
     for _, _, _, run_dir in runs:
         assert os.path.isfile(os.path.join(run_dir, "policy.msgpack"))
+    with sqlite3.connect(store) as db:  # 400 steps < curve_every: one point, at the end
+        curves = [json.loads(c) for (c,) in db.execute("SELECT curve FROM runs")]
+    assert all(len(c) == 1 and c[0][0] == 400 for c in curves)
 
     again = run_cli("sweep", str(spec), "--store", str(store), "--json", timeout=300)
     assert again.returncode == 0 and json.loads(again.stdout)["done"] == 4  # nothing left to do
@@ -77,18 +82,19 @@ def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(sma
     report = run_cli("report", str(store), "--out", str(tmp_path / "report"), "--reps", "500")
     assert report.returncode == 0, report.stderr
     summary = json.loads((tmp_path / "report" / "summary.json").read_text())
-    assert set(summary["methods"]) == {"TD3+BC", "TD3+BC + actor defense (actor)"}
+    assert set(summary["lambda"]) == {"TD3+BC", "TD3+BC + actor defense (actor)"}
     with sqlite3.connect(store) as db:
         clean = [v for (v,) in db.execute(
             "SELECT normalized_mean FROM evals JOIN runs ON runs.key = evals.run_key "
             "WHERE attack='clean' AND config LIKE '%\"defense\": \"none\"%'")]
     from scipy import stats as scipy_stats
 
-    iqm = summary["methods"]["TD3+BC"]["aggregate"]["clean"]["iqm"]["value"]
+    iqm = summary["table1"]["methods"]["TD3+BC"]["clean"]["iqm"]["value"]
     assert iqm == pytest.approx(scipy_stats.trim_mean(clean, 0.25))
     table = (tmp_path / "report" / "table1.md").read_text()
     assert "| TD3+BC |" in table and "random@0.05" in table
     assert (tmp_path / "report" / "aggregate.png").stat().st_size > 1000
+    assert (tmp_path / "report" / "learning_curves.png").stat().st_size > 1000
     assert "\\begin{tabular}" in (tmp_path / "report" / "table1.tex").read_text()
 
 

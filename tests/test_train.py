@@ -52,6 +52,18 @@ def test_policy_acts_on_raw_observations(trained_run, small_dataset_path):
     assert np.abs(policy(raw)).max() <= 1.0
 
 
+def test_the_learning_curve_is_a_clean_evaluation_every_eval_every_steps(trained_run):
+    rows = RunDir.at(trained_run).read_metrics()
+    curve = [r for r in rows if "eval_normalized" in r]
+    assert sorted((r["step"], r["seed"]) for r in curve) == [(1000, 0), (1000, 1), (2000, 0), (2000, 1)]
+    final = orad.evaluate(orad.load_policy(trained_run), episodes=2)  # the same episodes, the final networks
+    for r in curve[-2:]:
+        assert r["eval_return"] == pytest.approx(final.returns[r["seed"]].mean(), rel=1e-6)
+        assert r["eval_normalized"] == pytest.approx(final.normalized[r["seed"]].mean(), rel=1e-6)
+    identity = json.loads((Path(trained_run) / "run.json").read_text())["identity"]["train"]
+    assert "eval_every" not in identity  # evaluating more or less often does not make it another run
+
+
 def test_rerunning_a_finished_run_reports_it_without_training(trained_run, small_dataset_path):
     before = RunDir.at(trained_run).result_file.read_bytes()
     messages = []

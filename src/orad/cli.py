@@ -329,7 +329,8 @@ def cmd_report(args) -> int:
     from orad.report import write_report
 
     out = write_report(args.store, args.out, select=args.select, reps=args.reps)
-    print(f"report written to {out}: table1.md, table1.tex, per_task.md, aggregate.png, summary.json")
+    written = sorted(p.name for p in out.iterdir() if p.suffix in (".md", ".tex", ".png", ".json"))
+    print(f"report written to {out}: {', '.join(written)}")
     return 0
 
 
@@ -544,10 +545,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     report = commands.add_parser(
         "report", help="tables and figures of a results store (Markdown, LaTeX, PNG)",
-        description="Aggregate a sweep's results store into the paper's tables and figures: IQM per method under "
-        "clean and each attack with 95% stratified-bootstrap CIs and % change (table1.md/.tex), mean and std per "
-        "dataset (per_task.md), an aggregate figure (aggregate.png) and every number (summary.json). The report "
-        "is regenerated from the store alone.",
+        description="Aggregate a sweep's results store into the paper's tables and figures, from the store alone:\n"
+        "  table1.md/.tex      IQM [95% stratified-bootstrap CI] per method under clean and each attack, % change\n"
+        "                      (over the datasets every method has, at eps 0.05 when present)\n"
+        "  aggregate.md/.png   IQM, mean, median with CIs per dataset type and overall\n"
+        "  per_task.md         mean +- std per dataset and method, with the selected lambda\n"
+        "  robustness.png      IQM against eps for each attack\n"
+        "  profiles.png        performance profiles, clean and attacked\n"
+        "  improvement.md      P(defended > undefended), clean and attacked\n"
+        "  training_cost.md/.png   hours per 500k steps and updates/s per method\n"
+        "  learning_curves.png clean score against step (specs with curve_every)\n"
+        "  summary.json        every number\n\n"
+        "example: orad report runs/sweeps/quick/results.sqlite --out docs/results/quick",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     report.add_argument("store", help="a results store (results.sqlite of `orad sweep`)")
@@ -555,7 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_argument("--select", default="paper", choices=("paper", "first-seed"),
                         help="lambda selection: paper (best under attack, optimistic) or first-seed (chosen on "
                         "seed 0, reported on the other seeds)")
-    report.add_argument("--reps", type=int, default=10_000, help="bootstrap resamples (rliable's default is 50000)")
+    report.add_argument("--reps", type=int, default=2_000,
+                        help="bootstrap resamples per interval (default 2000; rliable's papers use 50000, which "
+                        "takes ~25x longer)")
     report.set_defaults(func=cmd_report)
 
     evaluation = commands.add_parser(

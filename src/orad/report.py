@@ -1,195 +1,361 @@
 """`orad report STORE --out DIR`: the paper's tables and figures, regenerated from a results store alone.
 
 Methods are (algorithm, defense, training attack); a task is a dataset; runs are seeds. For each method and
-each evaluation (clean, or an attack at an eps), the normalized scores form a (seeds, datasets) matrix, which
+each evaluation (clean, or an attack at an eps) the normalized scores form a (seeds, datasets) matrix, which
 stats.py aggregates (IQM, mean, median with 95% stratified-bootstrap CIs).
+
+Which datasets are aggregated: the paper compares the three algorithms on walker2d only (Table 1) and TD3+BC's
+defenses on all nine datasets (its Figure 2). So Table 1 aggregates every method over the datasets that all
+methods share, and the aggregate figure compares the methods that cover every dataset of the store, per
+dataset type (expert, medium-replay, ...) and overall. Table 1 and the aggregate figure show one radius, the
+"table eps" (the paper's 0.05 when the store has it, else the smallest); the robustness curves show them all.
 
 Lambda selection, as the paper does: for each method and dataset the lambda with the best mean score under
 attack (all attacks and eps of the store, clean excluded) is kept. This is optimistic (the same evaluations
 choose and report); `select="first-seed"` offers a held-out alternative: lambda is chosen on seed 0's
-scores and seed 0 is then left out of the reported matrix.
+scores and seed 0 is then left out of what is reported.
 
-Written: table1.md / table1.tex (IQM per method under clean and each attack, with % change against clean),
-per_task.md (mean and std per dataset and method), aggregate.png (IQM with CIs per method and evaluation),
-and summary.json (every number in the tables).
+Written:
+    table1.md / table1.tex   IQM [95% CI] per method under clean and each attack (% change against clean)
+    aggregate.md / .png      IQM, mean and median with CIs per dataset type and overall
+    per_task.md              mean +- std over seeds per dataset and method
+    robustness.png           IQM against eps per attack (eps 0 = clean), with CI bands
+    profiles.png             performance profiles (fraction of runs above each score), clean and attacked
+    improvement.md           probability that each defense beats its undefended algorithm, clean and attacked
+    training_cost.md / .png  training wall-clock and updates/s per method (hours per 500k steps, the
+                             paper's unit)
+    learning_curves.png      clean score against training step (when the sweep recorded curves)
+    summary.json             every number above
 """
 
 from __future__ import annotations
 
 import json
 from collections import defaultdict
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from orad import fileio, stats
+from orad.attacks import ATTACKS
 from orad.errors import ConfigError
 from orad.experiments.store import Store
 
 TITLES = {"td3bc": "TD3+BC", "cql": "CQL", "bcq": "BCQ"}
+PAPER_EPS = 0.05
 
 
-def _method(config: dict) -> str:
+def method_name(config: dict) -> str:
     title = TITLES.get(config["algo"], config["algo"])
     if config["defense"] == "none":
         return title
     return f"{title} + {config['defense']} defense ({config['training_attack']})"
 
 
-def _evaluation_name(attack: str, eps: float) -> str:
+def evaluation_name(attack: str, eps: float) -> str:
     return "clean" if attack == "clean" else f"{attack}@{eps:g}"
 
 
-def collect(store_path: str | Path, select: str = "paper") -> tuple[dict, list[str], list[str]]:
-    """{method: {evaluation: {dataset: {seed: score}}}} after lambda selection; the evaluations; the datasets."""
+def dataset_type(dataset: str) -> str:
+    """'walker2d-medium-replay' -> 'medium-replay'; a path's file stem otherwise."""
+    name = Path(dataset).stem
+    return name.split("-", 1)[1] if "-" in name else name
+
+
+@dataclass
+class Cell:
+    """One method on one dataset, at its selected lambda."""
+
+    lam: float
+    scores: dict  # {evaluation name: {seed: normalized score}}
+    runs: dict = field(default_factory=dict)  # {seed: {"wall_clock_s", "updates_per_s", "steps", "curve"}}
+
+
+@dataclass
+class Collected:
+    cells: dict  # {method: {dataset: Cell}}
+    evaluations: list  # [(name, attack, eps)], clean first
+    datasets: list
+    select: str
+
+    @property
+    def attacks(self) -> list[str]:
+        return list(dict.fromkeys(a for _, a, _ in self.evaluations if a != "clean"))
+
+    @property
+    def table_eps(self) -> float | None:
+        radii = sorted({e for _, a, e in self.evaluations if a != "clean"})
+        if not radii:
+            return None
+        return PAPER_EPS if any(abs(e - PAPER_EPS) < 1e-12 for e in radii) else radii[0]
+
+    @property
+    def table_evaluations(self) -> list[str]:
+        eps = self.table_eps
+        return [n for n, a, e in self.evaluations if a == "clean" or abs(e - eps) < 1e-12]
+
+
+def collect(store_path: str | Path, select: str = "paper") -> Collected:
+    """Every finished run's evaluations, grouped by method and dataset, after lambda selection."""
     if select not in ("paper", "first-seed"):
         raise ConfigError(f"unknown lambda selection {select!r}; valid: paper, first-seed")
     if not Path(store_path).is_file():
         raise ConfigError(f"{store_path}: no such results store")
     store = Store(store_path)
-    runs = {r["key"]: json.loads(r["config"]) for r in store.runs() if r["status"] == "done"}
-    # scores[method][dataset][lam][evaluation][seed]
-    scores: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(lambda: defaultdict(dict))))
-    evaluations = []
-    for row in store.evals():
-        config = runs.get(row["run_key"])
-        if config is None:
-            continue
-        name = _evaluation_name(row["attack"], row["eps"])
-        if name not in evaluations:
-            evaluations.append(name)
-        scores[_method(config)][config["dataset"]][config["lam"]][name][config["seed"]] = row["normalized_mean"]
+    runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
+    evals = store.evals()
     store.close()
-    if not scores:
+    # by_lam[method][dataset][lam] = Cell for that lambda
+    by_lam: dict = defaultdict(lambda: defaultdict(dict))
+    evaluations: dict = {}
+    for row in evals:
+        run = runs.get(row["run_key"])
+        if run is None:
+            continue
+        config = json.loads(run["config"])
+        name = evaluation_name(row["attack"], row["eps"])
+        evaluations[name] = (name, row["attack"], 0.0 if row["attack"] == "clean" else row["eps"])
+        cell = by_lam[method_name(config)][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
+        cell.scores.setdefault(name, {})[config["seed"]] = row["normalized_mean"]
+        cell.runs[config["seed"]] = {"wall_clock_s": run["wall_clock_s"], "updates_per_s": run["updates_per_s"],
+                                     "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
+    if not by_lam:
         raise ConfigError(f"{store_path}: no finished runs with evaluations yet")
-    evaluations.sort(key=lambda n: (n != "clean", n))
-    attacked = [n for n in evaluations if n != "clean"]
+    order = ["clean", *ATTACKS]  # the paper's order: random, critic, robust critic, actor
+    ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
+    attacked = [n for n, a, _ in ordered if a != "clean"]
 
-    chosen: dict = defaultdict(dict)
-    for method, by_dataset in scores.items():
-        for dataset, by_lam in by_dataset.items():
+    cells: dict = defaultdict(dict)
+    for method, datasets in by_lam.items():
+        for dataset, lams in datasets.items():
             def merit(lam):
-                rows = by_lam[lam]
-                names = attacked or evaluations
-                seeds = [0] if select == "first-seed" else None
-                values = [v for n in names for s, v in rows.get(n, {}).items() if seeds is None or s in seeds]
+                chosen_on = attacked or [n for n, _, _ in ordered]
+                values = [v for n in chosen_on for s, v in lams[lam].scores.get(n, {}).items()
+                          if select == "paper" or s == 0]
                 return np.mean(values) if values else -np.inf
 
-            best = max(by_lam, key=merit)
-            kept = by_lam[best]
+            best = lams[max(lams, key=merit)]
             if select == "first-seed":
-                kept = {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in kept.items()}
-            chosen[method][dataset] = {"lam": best, "scores": kept}
-    datasets = sorted({d for by_dataset in chosen.values() for d in by_dataset})
-    return chosen, evaluations, datasets
+                best = Cell(best.lam, {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in best.scores.items()},
+                            {s: r for s, r in best.runs.items() if s != 0})
+            cells[method][dataset] = best
+    algos = list(TITLES)
+    methods = sorted(cells, key=lambda m: (next((i for i, a in enumerate(algos) if TITLES[a] == m.split(" + ")[0]),
+                                                 len(algos)), " + " in m, m))
+    return Collected({m: cells[m] for m in methods}, ordered, sorted({d for ds in cells.values() for d in ds}), select)
 
 
-def _matrix(by_dataset: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
-    """(seeds, datasets) scores, or None when any dataset lacks this evaluation."""
+def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
+    """(seeds, datasets) scores of one method, or None when a dataset lacks this evaluation."""
     columns = []
     for dataset in datasets:
-        seeds = by_dataset.get(dataset, {}).get("scores", {}).get(evaluation)
+        seeds = cells[dataset].scores.get(evaluation) if dataset in cells else None
         if not seeds:
             return None
         columns.append([seeds[s] for s in sorted(seeds)])
     runs = min(len(c) for c in columns)
+    if runs == 0:
+        return None
     return np.array([c[:runs] for c in columns]).T
 
 
-def write_report(store_path: str | Path, out: str | Path, select: str = "paper", reps: int = 10_000) -> Path:
-    chosen, evaluations, datasets = collect(store_path, select)
+_AGGREGATES: dict = {}
+
+
+def _aggregate(cells: dict, evaluation: str, datasets: list[str], reps: int) -> dict | None:
+    """IQM/mean/median with CIs of one method's scores, or None; memoized (tables and figures share them)."""
+    matrix = score_matrix(cells, evaluation, datasets)
+    if matrix is None:
+        return None
+    key = (matrix.tobytes(), matrix.shape, reps)
+    if key not in _AGGREGATES:
+        estimate = stats.aggregate({"m": matrix}, reps=reps)["m"]
+        _AGGREGATES[key] = {m: e.as_dict() for m, e in estimate.items()} | {"runs": int(matrix.shape[0])}
+    return _AGGREGATES[key]
+
+
+def write_report(store_path: str | Path, out: str | Path, select: str = "paper", reps: int = 2_000) -> Path:
+    """Write every table and figure of the module docstring into `out`; returns `out`."""
+    if not isinstance(reps, int) or reps < 100:
+        raise ConfigError(f"--reps must be an integer >= 100 (got {reps!r})")
+    data = collect(store_path, select)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    summary: dict = {"datasets": datasets, "evaluations": evaluations, "lambda_selection": select, "methods": {}}
-    for method, by_dataset in chosen.items():
-        entry = {"lambda": {d: v["lam"] for d, v in by_dataset.items()}, "aggregate": {}, "per_task": {}}
-        for evaluation in evaluations:
-            matrix = _matrix(by_dataset, evaluation, datasets)
-            if matrix is not None:
-                estimate = stats.aggregate({method: matrix}, reps=reps)[method]
-                entry["aggregate"][evaluation] = {m: e.as_dict() for m, e in estimate.items()}
-            for dataset in datasets:
-                seeds = by_dataset.get(dataset, {}).get("scores", {}).get(evaluation)
-                if seeds:
-                    values = np.array(list(seeds.values()))
-                    entry["per_task"].setdefault(dataset, {})[evaluation] = {
-                        "mean": float(values.mean()), "std": float(values.std()), "runs": len(values)}
-        summary["methods"][method] = entry
+    methods = list(data.cells)
+    shared = [d for d in data.datasets if all(d in data.cells[m] for m in methods)]
+    full = [m for m in methods if all(d in data.cells[m] for d in data.datasets)]
+    groups = {t: [d for d in data.datasets if dataset_type(d) == t]
+              for t in dict.fromkeys(dataset_type(d) for d in data.datasets)}
+    if len(groups) > 1 or len(data.datasets) > 1:
+        groups["overall"] = list(data.datasets)
+
+    summary: dict = {
+        "store": str(store_path), "lambda_selection": select, "datasets": data.datasets, "table_eps": data.table_eps,
+        "evaluations": [n for n, _, _ in data.evaluations],
+        "lambda": {m: {d: c.lam for d, c in data.cells[m].items()} for m in methods},
+        "table1": {"datasets": shared, "methods": {}},
+        "aggregate": {"methods": full, "groups": {}},
+        "robustness": {}, "per_task": {}, "improvement": {}, "training_cost": {},
+    }
+    if shared:
+        for m in methods:
+            summary["table1"]["methods"][m] = {
+                e: a for e in data.table_evaluations if (a := _aggregate(data.cells[m], e, shared, reps))}
+    for group, datasets in groups.items():
+        summary["aggregate"]["groups"][group] = {
+            m: {e: a for e in data.table_evaluations if (a := _aggregate(data.cells[m], e, datasets, reps))}
+            for m in full}
+    for m in full:  # overall IQM against eps, per attack
+        curves = {}
+        for attack in data.attacks:
+            series = [(0.0, "clean")] if "clean" in summary["evaluations"] else []
+            series += [(e, n) for n, a, e in data.evaluations if a == attack]
+            if len(series) < 2:
+                continue
+            curves[attack] = [{"eps": e, **({"iqm": a["iqm"]} if (a := _aggregate(
+                data.cells[m], n, data.datasets, reps)) else {})} for e, n in series]
+        summary["robustness"][m] = curves
+    for m in methods:
+        summary["per_task"][m] = {
+            d: {n: {"mean": float(np.mean(list(v.values()))), "std": float(np.std(list(v.values()))), "runs": len(v)}
+                for n, v in cell.scores.items()} for d, cell in data.cells[m].items()}
+        runs = [r for cell in data.cells[m].values() for r in cell.runs.values() if r["updates_per_s"]]
+        if runs:
+            hours = np.array([500_000 / r["updates_per_s"] / 3600 for r in runs])
+            summary["training_cost"][m] = {"runs": len(runs), "updates_per_s": float(np.mean([r["updates_per_s"]
+                                           for r in runs])), "hours_per_500k": float(hours.mean()),
+                                           "hours_per_500k_std": float(hours.std()),
+                                           "wall_clock_s": float(np.mean([r["wall_clock_s"] for r in runs]))}
+    summary["improvement"] = _improvements(data, methods, reps)
+
     fileio.write_json(out / "summary.json", summary)
-    (out / "table1.md").write_text(_table1(summary, markdown=True))
-    (out / "table1.tex").write_text(_table1(summary, markdown=False))
-    (out / "per_task.md").write_text(_per_task(summary))
-    _figure(summary, out / "aggregate.png")
+    (out / "table1.md").write_text(_table1(summary, data, markdown=True))
+    (out / "table1.tex").write_text(_table1(summary, data, markdown=False))
+    (out / "aggregate.md").write_text(_aggregate_table(summary, data))
+    (out / "per_task.md").write_text(_per_task(summary, data))
+    (out / "improvement.md").write_text(_improvement_table(summary))
+    (out / "training_cost.md").write_text(_cost_table(summary))
+    from orad import report_figures
+
+    report_figures.aggregate(summary, data.table_evaluations, out / "aggregate.png")
+    report_figures.robustness(summary, out / "robustness.png")
+    report_figures.profiles(data, full, out / "profiles.png", reps)
+    report_figures.training_cost(summary, out / "training_cost.png")
+    report_figures.learning_curves(data, out / "learning_curves.png")
     return out
 
 
-def _cell(entry: dict, evaluation: str) -> str:
-    aggregate = entry["aggregate"].get(evaluation)
-    if aggregate is None:
+def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
+    """P(defended > undefended) per defended method, on the datasets both have: clean, and under attack
+    (every attack at the table eps as a task of its own)."""
+    results = {}
+    attacked = [n for n in data.table_evaluations if n != "clean"]
+    for m in methods:
+        base = m.split(" + ")[0]
+        if m == base or base not in data.cells:
+            continue
+        datasets = [d for d in data.datasets if d in data.cells[m] and d in data.cells[base]]
+        entry = {"against": base, "datasets": datasets}
+        for label, names in (("clean", ["clean"]), ("attacked", attacked)):
+            pairs = [(score_matrix(data.cells[m], n, datasets), score_matrix(data.cells[base], n, datasets))
+                     for n in names]
+            pairs = [(x, y) for x, y in pairs if x is not None and y is not None]
+            if not pairs or not datasets:
+                continue
+            runs = min(min(x.shape[0], y.shape[0]) for x, y in pairs)
+            x = np.concatenate([p[0][:runs] for p in pairs], axis=1)
+            y = np.concatenate([p[1][:runs] for p in pairs], axis=1)
+            entry[label] = stats.probability_of_improvement(x, y, reps=reps).as_dict()
+        results[m] = entry
+    return results
+
+
+def _interval(a: dict | None, metric: str = "iqm", clean: dict | None = None) -> str:
+    if not a:
         return "-"
-    iqm = aggregate["iqm"]
-    text = f"{iqm['value']:.2f} [{iqm['low']:.2f}, {iqm['high']:.2f}]"
-    clean = entry["aggregate"].get("clean")
-    if evaluation != "clean" and clean and clean["iqm"]["value"]:
-        text += f" ({100 * (iqm['value'] / clean['iqm']['value'] - 1):+.0f}%)"
+    e = a[metric]
+    text = f"{e['value']:.2f} [{e['low']:.2f}, {e['high']:.2f}]"
+    if clean and clean[metric]["value"]:
+        text += f" ({100 * (e['value'] / clean[metric]['value'] - 1):+.0f}%)"
     return text
 
 
-def _table1(summary: dict, markdown: bool) -> str:
-    evaluations = summary["evaluations"]
-    rows = [[method] + [_cell(entry, e) for e in evaluations] for method, entry in summary["methods"].items()]
-    header = ["method"] + evaluations
-    caption = (f"IQM of normalized scores over {len(summary['datasets'])} dataset(s) "
-               f"({', '.join(summary['datasets'])}) x seeds, 95% stratified-bootstrap CI, change against clean; "
-               f"lambda selection: {summary['lambda_selection']}.")
+def _rows_table(header: list[str], rows: list[list[str]], markdown: bool, caption: str) -> str:
     if markdown:
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(r) + " |" for r in rows]
         return caption + "\n\n" + "\n".join(lines) + "\n"
-    escape = lambda s: s.replace("%", r"\%").replace("_", r"\_").replace("@", r"@")  # noqa: E731
-    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l" + "c" * len(evaluations) + "}", r"\toprule",
+    escape = lambda s: s.replace("%", r"\%").replace("_", r"\_")  # noqa: E731
+    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l" + "c" * (len(header) - 1) + "}", r"\toprule",
              " & ".join(escape(h) for h in header) + r" \\", r"\midrule"]
     lines += [" & ".join(escape(c) for c in r) + r" \\" for r in rows]
     lines += [r"\bottomrule", r"\end{tabular}", r"\caption{" + escape(caption) + "}", r"\end{table}"]
     return "\n".join(lines) + "\n"
 
 
-def _per_task(summary: dict) -> str:
-    evaluations = summary["evaluations"]
-    lines = ["Mean +- std of normalized scores over seeds, per dataset and method.", ""]
-    for dataset in summary["datasets"]:
-        lines += [f"### {dataset}", "", "| method | " + " | ".join(evaluations) + " |",
-                  "|" + "---|" * (len(evaluations) + 1)]
-        for method, entry in summary["methods"].items():
-            cells = entry["per_task"].get(dataset, {})
-            lines.append(f"| {method} | " + " | ".join(
-                f"{cells[e]['mean']:.2f} +- {cells[e]['std']:.2f}" if e in cells else "-" for e in evaluations) + " |")
+def _table1(summary: dict, data: Collected, markdown: bool) -> str:
+    shared = summary["table1"]["datasets"]
+    if not shared:
+        return "No dataset is shared by every method: no Table 1 (see aggregate.md).\n"
+    names = data.table_evaluations
+    rows = []
+    for m, entry in summary["table1"]["methods"].items():
+        rows.append([m] + [_interval(entry.get(n), clean=entry.get("clean") if n != "clean" else None) for n in names])
+    caption = (f"IQM of normalized scores over the {len(shared)} dataset(s) every method has "
+               f"({', '.join(shared)}) x seeds, 95% stratified-bootstrap CI, change against clean; "
+               f"eps {summary['table_eps']}; lambda selection: {summary['lambda_selection']}.")
+    return _rows_table(["method"] + names, rows, markdown, caption)
+
+
+def _aggregate_table(summary: dict, data: Collected) -> str:
+    names = data.table_evaluations
+    methods = summary["aggregate"]["methods"]
+    if not methods:
+        return "No method covers every dataset of the store: no aggregate (see table1.md and per_task.md).\n"
+    parts = [f"IQM, mean and median [95% CI] of the methods that cover every dataset ({len(data.datasets)}), "
+             f"per dataset type and overall; eps {summary['table_eps']}.", ""]
+    for group, by_method in summary["aggregate"]["groups"].items():
+        for metric in stats.METRICS:
+            rows = [[m] + [_interval(by_method[m].get(n), metric) for n in names] for m in methods]
+            parts.append(_rows_table(["method"] + names, rows, True, f"### {group}: {metric}"))
+    return "\n".join(parts)
+
+
+def _per_task(summary: dict, data: Collected) -> str:
+    names = [n for n, _, _ in data.evaluations]
+    lines = ["Mean +- std of normalized scores over seeds, per dataset and method (lambda as selected).", ""]
+    for dataset in data.datasets:
+        lines += [f"### {dataset}", "", "| method | lambda | " + " | ".join(names) + " |",
+                  "|" + "---|" * (len(names) + 2)]
+        for m, by_dataset in summary["per_task"].items():
+            if dataset not in by_dataset:
+                continue
+            cells = by_dataset[dataset]
+            lam = summary["lambda"][m][dataset]
+            lines.append(f"| {m} | {lam:g} | " + " | ".join(
+                f"{cells[n]['mean']:.2f} +- {cells[n]['std']:.2f}" if n in cells else "-" for n in names) + " |")
         lines.append("")
     return "\n".join(lines)
 
 
-def _figure(summary: dict, path: Path) -> None:
-    import matplotlib
+def _improvement_table(summary: dict) -> str:
+    lines = ["Probability of improvement P(defended > undefended) over runs and tasks, 95% CI "
+             "(attacked: every attack at the table eps counts as a task).", "",
+             "| method | against | clean | attacked |", "|---|---|---|---|"]
+    for m, entry in summary["improvement"].items():
+        cells = [f"{entry[k]['value']:.2f} [{entry[k]['low']:.2f}, {entry[k]['high']:.2f}]" if k in entry else "-"
+                 for k in ("clean", "attacked")]
+        lines.append(f"| {m} | {entry['against']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    methods, evaluations = list(summary["methods"]), summary["evaluations"]
-    fig, ax = plt.subplots(figsize=(2 + 1.6 * len(evaluations), 1 + 0.5 * len(methods) * len(evaluations) / 2))
-    width = 0.8 / max(len(methods), 1)
-    for i, method in enumerate(methods):
-        xs, values, errors = [], [], [[], []]
-        for j, evaluation in enumerate(evaluations):
-            iqm = summary["methods"][method]["aggregate"].get(evaluation, {}).get("iqm")
-            if iqm:
-                xs.append(j + i * width)
-                values.append(iqm["value"])
-                errors[0].append(iqm["value"] - iqm["low"])
-                errors[1].append(iqm["high"] - iqm["value"])
-        ax.bar(xs, values, width, yerr=errors, capsize=3, label=method)
-    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(evaluations))], evaluations)
-    ax.set_ylabel("IQM normalized score (95% CI)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def _cost_table(summary: dict) -> str:
+    lines = ["Training cost per method (this machine's runs; the paper: TD3+BC 3.05 h, actor defense 4.55 h, "
+             "critic defense 5.56 h per 500k steps on its GPU).", "",
+             "| method | runs | updates/s | hours per 500k steps | mean wall-clock of a run (s) |",
+             "|---|---:|---:|---:|---:|"]
+    for m, c in summary["training_cost"].items():
+        lines.append(f"| {m} | {c['runs']} | {c['updates_per_s']:.1f} | {c['hours_per_500k']:.2f} +- "
+                     f"{c['hours_per_500k_std']:.2f} | {c['wall_clock_s']:.0f} |")
+    return "\n".join(lines) + "\n"

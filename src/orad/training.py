@@ -44,6 +44,8 @@ class TrainConfig:
     log_every: int = option(1_000, "gradient steps per compiled call; one metrics line per seed each time")
     algo_config: Any = option(None, "the algorithm's hyperparameters (None: its defaults)")
     defense: Any = option(None, "the defense, a DefenseConfig (None: no defense)")
+    eval_every: int = option(0, "gradient steps between clean evaluations for the learning curve (0: none)")
+    eval_episodes: int = option(5, "episodes per seed of each learning-curve evaluation")
 
     def resolved_algo_config(self, algo: Algorithm):
         return self.algo_config if self.algo_config is not None else algo.config_cls()
@@ -88,6 +90,13 @@ def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
                 f"--{name.replace('_', '-')} must be a multiple of {per_update} ({algo.name} does {per_update} "
                 f"gradient steps per update; got {value})"
             )
+    for name in ("eval_every", "eval_episodes"):
+        value = getattr(config, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+            raise ConfigError(f"--{name.replace('_', '-')} must be a non-negative integer (got {value!r})")
+    if config.eval_every and (config.eval_every % config.log_every or not config.eval_episodes):
+        raise ConfigError(f"--eval-every ({config.eval_every}) must be a multiple of --log-every ({config.log_every}) "
+                          f"and --eval-episodes positive")
     if config.checkpoint_every % config.log_every:
         raise ConfigError(
             f"--checkpoint-every ({config.checkpoint_every}) must be a multiple of --log-every ({config.log_every})"
@@ -168,7 +177,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     run = RunDir.at(out)
     defense_config = config.resolved_defense
     identity = {
-        "train": {**_jsonable(config), "algo_config": _jsonable(algo_config), "defense": _jsonable(defense_config)},
+        # the learning-curve evaluations do not change the trained numbers: not part of the run's identity
+        "train": {**_without(_jsonable(config), "eval_every", "eval_episodes"), "algo_config": _jsonable(algo_config), "defense": _jsonable(defense_config)},
         "env": env_spec.name,
         "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
     }
@@ -221,6 +231,10 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
                  "steps_per_s": n / seconds, "wall_clock_s": elapsed}
                 for i, seed in enumerate(config.seeds)
             ]
+            if config.eval_every and (step % config.eval_every == 0 or step == config.steps):
+                curve = curve_point(algo, algo_config, state, config, env_spec, dataset)
+                for row, (ret, score) in zip(last_metrics, curve):
+                    row.update(eval_return=ret, eval_normalized=score)
             run.append_metrics(last_metrics)
             if step % config.checkpoint_every == 0 or step == config.steps:
                 save_checkpoint(step, state)
@@ -246,6 +260,20 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     log(f"finished: {step} steps x {len(config.seeds)} seed(s) in {elapsed:.1f} s "
         f"({result['updates_per_s']:.0f} updates/s); policy in {run.policy_file}")
     return _result_from_json(run, result, resumed_from)
+
+
+def curve_point(algo: Algorithm, algo_config, state, config: TrainConfig, env_spec, dataset: Dataset):
+    """(mean return, mean normalized score) per seed of the networks as they are now: a clean evaluation of
+    `eval_episodes` episodes from the fixed evaluation seeds, so the points of a learning curve compare."""
+    from orad.evaluation import evaluate
+    from orad.policy import Policy
+
+    obs_mean, obs_std = dataset.observation_stats()
+    policy = Policy(algo, algo_config, env_spec, tuple(config.seeds), algo.actor_params(state),
+                    algo.critic_params(state), obs_mean, obs_std, dataset.observations.min(axis=0),
+                    dataset.observations.max(axis=0))
+    result = evaluate(policy, episodes=config.eval_episodes)
+    return [(float(r.mean()), float(n.mean())) for r, n in zip(result.returns, result.normalized)]
 
 
 def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, dataset: Dataset,
@@ -279,6 +307,10 @@ def _check_finite(metrics: dict, step: int, seeds, run: RunDir, checkpoint_step:
                 f"training diverged: {name} = {float(values[bad][0])} for seed {seed} by step {step}; stopped, "
                 f"{kept}. Lower the learning rates or lambda, or check the dataset's reward scale"
             )
+
+
+def _without(mapping: dict, *keys: str) -> dict:
+    return {k: v for k, v in mapping.items() if k not in keys}
 
 
 def _jsonable(obj) -> dict:

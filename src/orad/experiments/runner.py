@@ -22,6 +22,7 @@ from pathlib import Path
 from orad.errors import OradError
 from orad.experiments.spec import ExperimentSpec, TrainJob
 from orad.experiments.store import Store
+from orad.rundir import RunDir
 
 SINGLE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
@@ -39,13 +40,18 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     from orad.training import TrainConfig, train
 
     out = runs_dir(store_path) / job.key
-    every = min(10_000, job.steps)
+    settings = spec.evaluation
+    # One compiled call per 1000 steps when that divides the run (else one call), a checkpoint every 10
+    # calls; the learning curve's evaluations (multiples of 1000 steps) fall on call boundaries.
+    log_every = 1_000 if job.steps % 1_000 == 0 else job.steps
+    curve_every = 0 if not settings.curve_every else settings.curve_every if log_every == 1_000 else job.steps
     config = TrainConfig(dataset=job.dataset, algo=job.algo, steps=job.steps, seeds=(job.seed,),
-                         checkpoint_every=every, log_every=min(1_000, every),
+                         checkpoint_every=min(10 * log_every, job.steps), log_every=log_every,
+                         eval_every=curve_every,
+                         eval_episodes=settings.curve_episodes,
                          defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam))
     result = train(config, out, progress=False, log=lambda _: None)
     policy = load_policy(out)
-    settings = spec.evaluation
     robust = None
     for attack, eps in spec.evaluations:
         if store.has_eval(job.key, attack, eps):
@@ -58,10 +64,12 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
         started = time.perf_counter()
         evaluation = evaluate(policy, episodes=settings.episodes, attack=attack, robust_critic=robust,
                               attack_config=AttackConfig(eps=eps, steps=settings.pgd_steps,
-                                                         step_size=settings.step_size))
+                                                         step_size=settings.step_size_at(eps)))
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
                           evaluation.normalized.ravel().tolist(), time.perf_counter() - started)
-    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out))
+    curve = [(row["step"], row["eval_return"], row["eval_normalized"])
+             for row in RunDir.at(out).read_metrics() if "eval_normalized" in row]
+    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve)
 
 
 def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None) -> None:
@@ -106,7 +114,7 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
     left = total - done - counts["failed"]
     eta = f", ETA {left / rate / 60:.1f} min" if rate > 0 and left > 0 else ""
     return (f"sweep: {done}/{total} done, {counts['running']} running, {counts['failed']} failed, "
-            f"{counts['pending']} pending{eta}")
+            f"{counts['pending']} pending, {(time.time() - started) / 60:.1f} min elapsed{eta}")
 
 
 def _ray_worker(spec: ExperimentSpec, store_path: str, index: int) -> None:
@@ -165,36 +173,39 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         ray, remote = _start_ray(workers, address, log)
         try:
             pending = [remote.remote(spec, str(store_path), i) for i in range(workers)]
-            last = ""
-            while pending:
+
+            def running() -> bool:
+                nonlocal pending
                 _, pending = ray.wait(pending, timeout=poll_s)
-                line = _progress_line(store.counts(), started, done_at_start, total)
-                if line != last:
-                    log(line)
-                    last = line
+                return bool(pending)
+
+            return _watch(running, store, started, done_at_start, total, log, 0.0)
         finally:
             ray.shutdown()
-        counts = store.counts()
-        log(_progress_line(counts, started, done_at_start, total))
-        return counts
     context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
     processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)]), daemon=True)
                  for i in range(workers)]
     for process in processes:
         process.start()
-    last = ""
     try:
-        while any(p.is_alive() for p in processes):
-            line = _progress_line(store.counts(), started, done_at_start, total)
-            if line != last:
-                log(line)
-                last = line
-            time.sleep(poll_s)
+        return _watch(lambda: any(p.is_alive() for p in processes), store, started, done_at_start, total, log, poll_s)
     finally:
         for process in processes:
             if process.is_alive():
                 process.terminate()
             process.join()
+
+
+def _watch(running, store: Store, started: float, done_at_start: int, total: int, log, poll_s: float) -> dict:
+    """Log a progress line whenever the counts change (and at least once a minute) while `running()` is true;
+    the final counts."""
+    last, logged = None, 0.0
+    while running():
+        counts = store.counts()
+        if counts != last or time.time() - logged > 60:
+            log(_progress_line(counts, started, done_at_start, total))
+            last, logged = counts, time.time()
+        time.sleep(poll_s)
     counts = store.counts()
     log(_progress_line(counts, started, done_at_start, total))
     return counts

@@ -14,7 +14,9 @@
     eps = [0.05]
     episodes = 5
     pgd_steps = 5
-    step_size = 0.01
+    step_size = "eps/steps"                # PGD step: a number, or eps / pgd_steps (the default; 0.01 at 0.05)
+    curve_every = 1000                     # learning curve: a clean evaluation every N steps (0: none)
+    curve_episodes = 5
 
 The grid is algos x datasets x (none + defenses x training attacks x lambdas) x seeds; an undefended run has
 no attack or lambda. Several grids are written as an array of tables, `[[train]]`, and their union is run
@@ -37,7 +39,8 @@ from orad.defenses import DEFAULT_ATTACK, DEFENSES, TRAINING_ATTACKS
 from orad.errors import ConfigError
 
 TRAIN_KEYS = {"algos", "datasets", "defenses", "training_attacks", "lambdas", "seeds", "steps"}
-EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size"}
+SCALED_STEP = "eps/steps"  # the paper's 0.01 at eps 0.05 with 5 steps, scaled with the radius
+EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size", "curve_every", "curve_episodes"}
 
 
 @dataclass(frozen=True)
@@ -67,7 +70,12 @@ class EvalSettings:
     eps: tuple[float, ...]
     episodes: int
     pgd_steps: int
-    step_size: float
+    step_size: float | None  # None: eps / pgd_steps, so PGD can reach the whole ball at every radius
+
+    def step_size_at(self, eps: float) -> float:
+        return self.step_size if self.step_size is not None else eps / self.pgd_steps
+    curve_every: int = 0  # gradient steps between the clean evaluations of the learning curve (0: none)
+    curve_episodes: int = 5
 
 
 @dataclass(frozen=True)
@@ -172,12 +180,20 @@ def parse(text: str, where: str = "<spec>") -> ExperimentSpec:
     eval_attacks = _list(evaluation, "attacks", str, where, ("clean", *ATTACKS))
     eps = _list(evaluation, "eps", float, where) if any(a != "clean" for a in eval_attacks) else (0.0,)
     _non_negative(eps, "eps", where)
-    step_size = evaluation.get("step_size", 0.01)
-    if not isinstance(step_size, (int, float)) or isinstance(step_size, bool) or not step_size >= 0:
-        raise ConfigError(f"{where}: step_size must be a non-negative number (got {step_size!r})")
+    step_size = evaluation.get("step_size", SCALED_STEP)
+    if step_size != SCALED_STEP and (not isinstance(step_size, (int, float)) or isinstance(step_size, bool)
+                                     or not 0 <= step_size < float("inf")):
+        raise ConfigError(f"{where}: step_size must be a non-negative number or \"{SCALED_STEP}\" (got {step_size!r})")
+    curve_every = evaluation.get("curve_every", 0)
+    if not isinstance(curve_every, int) or isinstance(curve_every, bool) or curve_every < 0:
+        raise ConfigError(f"{where}: curve_every must be a non-negative integer (got {curve_every!r})")
+    if curve_every % 1000:
+        raise ConfigError(f"{where}: curve_every must be a multiple of 1000 (got {curve_every})")
     settings = EvalSettings(eval_attacks, eps, _positive_int(evaluation, "episodes", where),
                             _positive_int({"pgd_steps": evaluation.get("pgd_steps", 5)}, "pgd_steps", where),
-                            float(step_size))
+                            None if step_size == SCALED_STEP else float(step_size), curve_every,
+                            _positive_int({"curve_episodes": evaluation.get("curve_episodes", 5)}, "curve_episodes",
+                                          where))
     return ExperimentSpec(name, tuple(jobs), settings)
 
 

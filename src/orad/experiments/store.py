@@ -6,7 +6,8 @@ runner killed at any moment leaves every row either as it was or fully updated. 
 worker died (its process is gone) is handed out again, and its training resumes from its own checkpoint.
 
     runs   key (the job's hash) | spec | label | config (JSON) | seed | status pending/running/done/failed |
-           attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error
+           attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
+           curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
            wall_clock_s       -- one row per (run, attack, eps)
 """
@@ -29,7 +30,7 @@ CREATE TABLE IF NOT EXISTS runs (
     key TEXT PRIMARY KEY, spec TEXT NOT NULL, label TEXT NOT NULL, config TEXT NOT NULL, seed INTEGER NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
     attempts INTEGER NOT NULL DEFAULT 0, worker TEXT, started REAL, finished REAL,
-    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT
+    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT
 );
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
@@ -68,6 +69,9 @@ class Store:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.executescript(SCHEMA)
+            columns = {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}
+            if "curve" not in columns:  # a store written before learning curves were recorded
+                self._db.execute("ALTER TABLE runs ADD COLUMN curve TEXT")
         except (sqlite3.DatabaseError, OSError) as err:
             raise ConfigError(f"{self.path}: not a usable results store ({err})") from None
         self._db.row_factory = sqlite3.Row
@@ -115,10 +119,12 @@ class Store:
                 return TrainJob(**json.loads(row["config"]))
         return None
 
-    def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str) -> None:
+    def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str,
+               curve: list[tuple[int, float, float]] | None = None) -> None:
         with self._transaction() as db:
             db.execute("UPDATE runs SET status='done', finished=?, wall_clock_s=?, updates_per_s=?, run_dir=?, "
-                       "error=NULL WHERE key=?", (time.time(), wall_clock_s, updates_per_s, run_dir, key))
+                       "error=NULL, curve=? WHERE key=?",
+                       (time.time(), wall_clock_s, updates_per_s, run_dir, json.dumps(curve or []), key))
 
     def fail(self, key: str, error: str) -> None:
         with self._transaction() as db:

@@ -1,0 +1,136 @@
+"""`orad report` on a real SQLite store filled with known scores: the numbers of every table are checked against
+their definitions (IQM = 25% trimmed mean, % change, lambda selection, probability of improvement, cost)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from conftest import run_cli
+from orad.experiments.spec import TrainJob
+from orad.experiments.store import Store
+
+DATASETS = ["hopper-expert", "walker2d-expert", "walker2d-medium-replay"]
+SEEDS = [0, 1, 2]
+EVALS = [("clean", 0.0), ("random", 0.05), ("random", 0.1), ("critic", 0.05), ("critic", 0.1)]
+
+
+def _score(job: TrainJob, attack: str, eps: float) -> float:
+    """A known score: the defense keeps more of the clean score under attack; lambda 1 beats lambda 0.1 except on
+    seed 0 (where the held-out selection must then pick 0.1)."""
+    base = 60.0 + 10 * DATASETS.index(job.dataset) + job.seed
+    drop = {"clean": 0.0, "random": 100.0, "critic": 300.0}[attack] * eps
+    if job.defense != "none":
+        better = (job.lam == 1.0) != (job.seed == 0)
+        drop *= 0.3 if better else 0.6
+    return base - drop
+
+
+def _fill(path) -> dict[str, TrainJob]:
+    jobs = [TrainJob("td3bc", d, "none", "", 0.0, s, 1000) for d in DATASETS for s in SEEDS]
+    jobs += [TrainJob("td3bc", d, "actor", "actor", lam, s, 1000) for d in DATASETS for lam in (0.1, 1.0)
+             for s in SEEDS]
+    jobs += [TrainJob("cql", "walker2d-expert", "none", "", 0.0, s, 1000) for s in SEEDS]
+    store = Store(path)
+    store.add_jobs("synthetic", jobs)
+    by_key = {j.key: j for j in jobs}
+    while (job := store.claim()) is not None:
+        rate = {"td3bc": 300.0, "cql": 20.0}[job.algo] / (1.3 if job.defense != "none" else 1.0)
+        for attack, eps in EVALS:
+            score = _score(job, attack, eps)
+            store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
+        curve = [(500, 10.0, 20.0 + job.seed), (1000, 20.0, _score(job, "clean", 0.0))]
+        store.finish(job.key, 1000 / rate, rate, "nowhere", curve)
+    store.close()
+    return by_key
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    jobs = _fill(root / "results.sqlite")
+    done = run_cli("report", str(root / "results.sqlite"), "--out", str(root / "paper"), "--reps", "300")
+    assert done.returncode == 0, done.stderr
+    held_out = run_cli("report", str(root / "results.sqlite"), "--out", str(root / "held-out"), "--reps", "300",
+                       "--select", "first-seed")
+    assert held_out.returncode == 0, held_out.stderr
+    return root, jobs, done.stdout
+
+
+def _summary(root, name="paper") -> dict:
+    return json.loads((root / name / "summary.json").read_text())
+
+
+def test_every_table_and_figure_is_written_and_the_report_names_them(report):
+    root, _, stdout = report
+    for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "training_cost.md",
+                 "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
+        assert (root / "paper" / name).stat().st_size > 200, name
+        assert name in stdout
+    assert "\\begin{tabular}" in (root / "paper" / "table1.tex").read_text()
+
+
+def test_table1_aggregates_every_method_over_the_datasets_all_share_at_the_paper_eps(report):
+    root, jobs, _ = report
+    summary = _summary(root)
+    assert summary["table1"]["datasets"] == ["walker2d-expert"] and summary["table_eps"] == 0.05
+    cql = [j for j in jobs.values() if j.algo == "cql"]
+    for evaluation, (attack, eps) in (("clean", ("clean", 0.0)), ("critic@0.05", ("critic", 0.05))):
+        expected = scipy_stats.trim_mean([_score(j, attack, eps) for j in cql], 0.25)
+        assert summary["table1"]["methods"]["CQL"][evaluation]["iqm"]["value"] == pytest.approx(expected)
+    assert set(summary["table1"]["methods"]["CQL"]) == {"clean", "random@0.05", "critic@0.05"}  # one radius
+    table = (root / "paper" / "table1.md").read_text()
+    clean = summary["table1"]["methods"]["CQL"]["clean"]["iqm"]["value"]
+    attacked = summary["table1"]["methods"]["CQL"]["critic@0.05"]["iqm"]["value"]
+    assert f"({100 * (attacked / clean - 1):+.0f}%)" in table
+
+
+def test_the_aggregate_compares_the_methods_covering_every_dataset_per_type_and_overall(report):
+    root, _, _ = report
+    summary = _summary(root)
+    assert "CQL" not in summary["aggregate"]["methods"] and len(summary["aggregate"]["methods"]) == 2
+    assert set(summary["aggregate"]["groups"]) == {"expert", "medium-replay", "overall"}
+    expert = summary["aggregate"]["groups"]["expert"]["TD3+BC"]["clean"]
+    expected = [60.0 + 10 * DATASETS.index(d) + s for d in ("hopper-expert", "walker2d-expert") for s in SEEDS]
+    assert expert["mean"]["value"] == pytest.approx(np.mean(expected))
+    for metric in ("iqm", "mean", "median"):
+        assert expert[metric]["low"] <= expert[metric]["value"] <= expert[metric]["high"]
+
+
+def test_lambda_is_selected_on_attacked_scores_and_the_held_out_variant_leaves_seed_0_out(report):
+    root, _, _ = report
+    defended = "TD3+BC + actor defense (actor)"
+    assert set(_summary(root)["lambda"][defended].values()) == {1.0}  # better on seeds 1 and 2
+    held_out = _summary(root, "held-out")
+    assert set(held_out["lambda"][defended].values()) == {0.1}  # better on seed 0, which chooses
+    assert held_out["per_task"][defended]["hopper-expert"]["clean"]["runs"] == 2
+
+
+def test_robustness_curves_fall_with_eps_and_the_defense_improves_under_attack(report):
+    root, _, _ = report
+    summary = _summary(root)
+    for method, curves in summary["robustness"].items():
+        values = [p["iqm"]["value"] for p in curves["critic"]]
+        assert [p["eps"] for p in curves["critic"]] == [0.0, 0.05, 0.1]
+        assert values[0] > values[1] > values[2], method
+    improvement = summary["improvement"]["TD3+BC + actor defense (actor)"]
+    assert improvement["against"] == "TD3+BC"
+    assert improvement["attacked"]["value"] > 0.9 and 0.3 < improvement["clean"]["value"] < 0.7  # equal when clean
+
+
+def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):
+    root, _, _ = report
+    cost = _summary(root)["training_cost"]
+    assert cost["TD3+BC"]["hours_per_500k"] == pytest.approx(500_000 / 300 / 3600)
+    assert cost["TD3+BC + actor defense (actor)"]["updates_per_s"] == pytest.approx(300 / 1.3)
+
+
+def test_a_store_without_finished_runs_or_with_bad_options_is_refused(tmp_path):
+    empty = tmp_path / "empty.sqlite"
+    Store(empty).close()
+    for args in ([str(empty)], [str(tmp_path / "missing.sqlite")], [str(empty), "--reps", "5"]):
+        done = run_cli("report", *args, "--out", str(tmp_path / "out"))
+        assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
