@@ -92,6 +92,13 @@ def test_evaluations_are_recorded_once_per_attack_and_eps(tmp_path):
     assert store.has_eval(key, "clean", 0.0) and not store.has_eval(key, "critic", 0.05)
     (row,) = store.evals()
     assert row["normalized_mean"] == 31.0
+    store.record_eval(key, "critic", 0.05, 2, 900.0, [28.0], 1.5, protocol='{"step_size": 0.01}')
+    assert store.has_eval(key, "critic", 0.05, '{"step_size": 0.01}')
+    assert not store.has_eval(key, "critic", 0.05, '{"step_size": 0.02}')  # other settings: evaluate again
+    store.finish(key, 1.0, 1.0, "nowhere")
+    assert store.reopen_incomplete([key], [("clean", 0.0, "")]) == 0  # has every evaluation asked for
+    assert store.reopen_incomplete([key], [("clean", 0.0, ""), ("critic", 0.05, '{"step_size": 0.02}')]) == 1
+    assert store.counts()["pending"] == 1 and store.claim().key == key
 
 
 def test_a_file_that_is_not_a_store_is_refused(tmp_path):

@@ -64,6 +64,7 @@ def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(sma
     assert "already there" in done.stderr and "sweep: 4/4 done" in done.stderr
     with sqlite3.connect(store) as db:
         runs = db.execute("SELECT key, status, attempts, run_dir FROM runs").fetchall()
+        runs_before = db.execute("SELECT wall_clock_s FROM runs").fetchall()
         evals = db.execute("SELECT run_key, attack, eps FROM evals").fetchall()
     assert len(runs) == 4 and all(status == "done" for _, status, _, _ in runs)
     assert sorted(attempts for _, _, attempts, _ in runs)[-1] >= 1
@@ -77,6 +78,15 @@ def test_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_once(sma
 
     again = run_cli("sweep", str(spec), "--store", str(store), "--json", timeout=300)
     assert again.returncode == 0 and json.loads(again.stdout)["done"] == 4  # nothing left to do
+
+    # A wider evaluation of the same runs: only the new evaluations are made, no run is trained again.
+    spec.write_text(SPEC.format(dataset=small_dataset_path).replace("eps = [0.05]", "eps = [0.05, 0.1]"))
+    wider = run_cli("sweep", str(spec), "--store", str(store), "--json", timeout=300)
+    assert wider.returncode == 0 and "4 to evaluate again" in wider.stderr, wider.stderr
+    with sqlite3.connect(store) as db:
+        assert db.execute("SELECT COUNT(*) FROM evals").fetchone()[0] == 4 * 3
+        assert db.execute("SELECT COUNT(*) FROM evals WHERE eps=0.05").fetchone()[0] == 4  # kept, not redone
+        assert [r[0] for r in db.execute("SELECT wall_clock_s FROM runs")] == [r[0] for r in runs_before]
 
     # The report, from the store alone: IQM of the stored scores, one row per method.
     report = run_cli("report", str(store), "--out", str(tmp_path / "report"), "--reps", "500")

@@ -54,7 +54,8 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     policy = load_policy(out)
     robust = None
     for attack, eps in spec.evaluations:
-        if store.has_eval(job.key, attack, eps):
+        protocol = settings.protocol(attack)
+        if store.has_eval(job.key, attack, eps, protocol):
             continue
         if attack == "robust_critic" and robust is None:
             from orad.robust_critic import RobustCriticConfig, robust_critic_params, robust_q
@@ -66,7 +67,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
                               attack_config=AttackConfig(eps=eps, steps=settings.pgd_steps,
                                                          step_size=settings.step_size_at(eps)))
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
-                          evaluation.normalized.ravel().tolist(), time.perf_counter() - started)
+                          evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol)
     curve = [(row["step"], row["eval_return"], row["eval_normalized"])
              for row in RunDir.at(out).read_metrics() if "eval_normalized" in row]
     store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve)
@@ -161,8 +162,11 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     store = Store(store_path)
     added = store.add_jobs(spec.name, list(spec.jobs))
     total = len(spec.jobs)
+    # finished runs the spec asks more of (another radius, other PGD settings): open again for those evaluations
+    wanted = [(a, e, spec.evaluation.protocol(a)) for a, e in spec.evaluations]
+    reopened = store.reopen_incomplete([j.key for j in spec.jobs], wanted)
     log(f"sweep {spec.name}: {total} runs x {len(spec.evaluations)} evaluations, store {store_path} "
-        f"({added} new, {total - added} already there)")
+        f"({added} new, {total - added} already there" + (f", {reopened} to evaluate again" if reopened else "") + ")")
     for dataset in dict.fromkeys(j.dataset for j in spec.jobs):
         if dataset in BUILDERS:  # a path is read by each worker as it is
             ensure_built(dataset, log=log)

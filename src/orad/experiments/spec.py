@@ -74,6 +74,13 @@ class EvalSettings:
 
     def step_size_at(self, eps: float) -> float:
         return self.step_size if self.step_size is not None else eps / self.pgd_steps
+
+    def protocol(self, attack: str) -> str:
+        """How an evaluation under `attack` is made (stored with it: other settings mean evaluating again)."""
+        if attack == "clean":
+            return json.dumps({"episodes": self.episodes})
+        return json.dumps({"episodes": self.episodes, "pgd_steps": self.pgd_steps,
+                           "step_size": "eps/steps" if self.step_size is None else self.step_size})
     curve_every: int = 0  # gradient steps between the clean evaluations of the learning curve (0: none)
     curve_episodes: int = 5
 

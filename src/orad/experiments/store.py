@@ -9,7 +9,7 @@ worker died (its process is gone) is handed out again, and its training resumes 
            attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
            curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
-           wall_clock_s       -- one row per (run, attack, eps)
+           wall_clock_s | protocol (JSON: episodes, PGD steps, step size)  -- one row per (run, attack, eps)
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ CREATE TABLE IF NOT EXISTS runs (
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
     return_mean REAL NOT NULL, normalized_mean REAL NOT NULL, normalized TEXT NOT NULL, wall_clock_s REAL,
+    protocol TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (run_key, attack, eps)
 );
 """
@@ -69,9 +70,10 @@ class Store:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.executescript(SCHEMA)
-            columns = {row[1] for row in self._db.execute("PRAGMA table_info(runs)")}
-            if "curve" not in columns:  # a store written before learning curves were recorded
-                self._db.execute("ALTER TABLE runs ADD COLUMN curve TEXT")
+            # stores written by earlier versions: add the columns they lack
+            for table, column, kind in (("runs", "curve", "TEXT"), ("evals", "protocol", "TEXT NOT NULL DEFAULT ''")):
+                if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
+                    self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
         except (sqlite3.DatabaseError, OSError) as err:
             raise ConfigError(f"{self.path}: not a usable results store ({err})") from None
         self._db.row_factory = sqlite3.Row
@@ -131,15 +133,29 @@ class Store:
             db.execute("UPDATE runs SET status='failed', finished=?, error=? WHERE key=?", (time.time(), error, key))
 
     def record_eval(self, key: str, attack: str, eps: float, episodes: int, return_mean: float,
-                    normalized: list[float], wall_clock_s: float) -> None:
+                    normalized: list[float], wall_clock_s: float, protocol: str = "") -> None:
+        """Store one evaluation; `protocol` names how it was made (e.g. PGD steps and step size), so that a
+        spec with other settings evaluates again instead of reusing it."""
         with self._transaction() as db:
-            db.execute("INSERT OR REPLACE INTO evals VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            db.execute("INSERT OR REPLACE INTO evals VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                        (key, attack, eps, episodes, return_mean, sum(normalized) / len(normalized),
-                        json.dumps(normalized), wall_clock_s))
+                        json.dumps(normalized), wall_clock_s, protocol))
 
-    def has_eval(self, key: str, attack: str, eps: float) -> bool:
-        return self._db.execute("SELECT 1 FROM evals WHERE run_key=? AND attack=? AND eps=?",
-                                (key, attack, eps)).fetchone() is not None
+    def reopen_incomplete(self, keys: list[str], wanted: list[tuple[str, float, str]]) -> int:
+        """Mark finished runs among `keys` that lack any wanted (attack, eps, protocol) evaluation as pending
+        again (their training is finished, so only the missing evaluations run); returns how many."""
+        with self._transaction() as db:
+            done = {r[0] for r in db.execute("SELECT key FROM runs WHERE status='done'")}
+            have: dict = {}
+            for run_key, attack, eps, protocol in db.execute("SELECT run_key, attack, eps, protocol FROM evals"):
+                have.setdefault(run_key, set()).add((attack, eps, protocol))
+            stale = [k for k in keys if k in done and not set(wanted) <= have.get(k, set())]
+            db.executemany("UPDATE runs SET status='pending' WHERE key=?", [(k,) for k in stale])
+        return len(stale)
+
+    def has_eval(self, key: str, attack: str, eps: float, protocol: str = "") -> bool:
+        return self._db.execute("SELECT 1 FROM evals WHERE run_key=? AND attack=? AND eps=? AND protocol=?",
+                                (key, attack, eps, protocol)).fetchone() is not None
 
     def counts(self) -> dict[str, int]:
         rows = self._db.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall()
