@@ -3,11 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import jax
@@ -79,51 +74,3 @@ def test_a_different_run_in_the_same_directory_is_refused(trained_run, small_dat
                               checkpoint_every=1000)
     with pytest.raises(RunDirError, match="holds a different run .*steps: 2000 there, 4000 now"):
         orad.train(config, trained_run, progress=False, log=lambda _: None)
-
-
-def _train_command(dataset: Path, out: Path) -> list[str]:
-    return [sys.executable, "-m", "orad.cli", "train", "--dataset", str(dataset), "--steps", "2000", "--seeds", "0,1",
-            "--log-every", "250", "--checkpoint-every", "500", "--out", str(out), "--no-progress", "--json"]
-
-
-def _checkpoint_step(run: RunDir) -> int:
-    try:
-        from flax import serialization
-
-        return int(serialization.msgpack_restore(run.checkpoint_file.read_bytes())["meta"]["step"])
-    except (FileNotFoundError, ValueError, KeyError):
-        return 0
-
-
-def test_sigkill_then_same_command_resumes_and_matches_an_uninterrupted_run(small_dataset_path, tmp_path):
-    killed = RunDir.at(tmp_path / "killed")
-    process = subprocess.Popen(_train_command(small_dataset_path, killed.path), stdout=subprocess.PIPE,
-                               stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 240
-    while _checkpoint_step(killed) < 1000 and time.time() < deadline and process.poll() is None:
-        time.sleep(0.2)
-    assert process.poll() is None, "training finished before it could be killed"
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    killed_at = _checkpoint_step(killed)
-    assert 1000 <= killed_at < 2000 and not killed.finished
-
-    resumed = subprocess.run(_train_command(small_dataset_path, killed.path), capture_output=True, text=True,
-                             timeout=300)
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {killed.path} from step {killed_at}/2000" in resumed.stderr
-    assert json.loads(resumed.stdout)["resumed_from"] == killed_at
-
-    steps = sorted((r["step"], r["seed"]) for r in killed.read_metrics())
-    assert steps == [(s, seed) for s in range(250, 2001, 250) for seed in (0, 1)]  # each exactly once
-
-    clean = RunDir.at(tmp_path / "clean")
-    uninterrupted = subprocess.run(_train_command(small_dataset_path, clean.path), capture_output=True, text=True,
-                                   timeout=300)
-    assert uninterrupted.returncode == 0, uninterrupted.stderr
-    a, b = orad.load_policy(killed.path), orad.load_policy(clean.path)
-    for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))  # bit for bit
-    losses = lambda run: [(r["step"], r["seed"], r["critic_loss"]) for r in sorted(  # noqa: E731
-        run.read_metrics(), key=lambda r: (r["step"], r["seed"]))]
-    assert losses(killed) == losses(clean)

@@ -157,20 +157,6 @@ def test_minari_export_reads_back_identically(use_zoo, tmp_path, monkeypatch):
         np.testing.assert_array_equal(getattr(copy, key), getattr(original, key), err_msg=key)
 
 
-def test_a_killed_build_leaves_no_file_that_passes_for_a_dataset(use_zoo, tmp_path):
-    out = tmp_path / "big.hdf5"
-    cmd = [sys.executable, "-m", "orad.cli", "data", "build", "hopper-random", "--transitions", "400000",
-           "--out", str(out), "--no-progress"]
-    process = subprocess.Popen(cmd, env={**os.environ, "ORAD_ZOO": str(use_zoo)}, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
-    time.sleep(6)
-    assert process.poll() is None, "the build finished before it could be killed"
-    os.kill(process.pid, signal.SIGKILL)
-    process.wait()
-    assert not out.exists()
-    assert cli.main(["data", "validate", str(out)]) == 2
-
-
 def test_online_sac_resumes_after_sigkill(tmp_path):
     out = tmp_path / "sac"
     cmd = [sys.executable, "-m", "orad.cli", "zoo", "train", "hopper", "--out", str(out), "--total-steps", "4000",

@@ -37,8 +37,11 @@ on a finished one it reports the result without training again.
 def _comma_separated(kind: type, noun: str):
     """An argparse type for '1,2,3'-style lists of `kind`."""
     def parse(text: str) -> tuple:
+        items = text.split(",")
+        if text.strip() and any(not x.strip() for x in items):
+            raise argparse.ArgumentTypeError(f"empty item in {text!r}; expected comma-separated {noun}s")
         try:
-            values = tuple(kind(x) for x in text.split(",") if x.strip())
+            values = tuple(kind(x) for x in items if x.strip())
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected comma-separated {noun}s, got {text!r}") from None
         if not values:
@@ -279,9 +282,19 @@ def cmd_train(args) -> int:
     from orad.defenses import DefenseConfig
     from orad.training import TrainConfig, train
 
-    algo = get_algorithm(args.algo or "td3bc")
+    algo = get_algorithm(args.algo if args.algo is not None else "td3bc")
     algo_config = _algorithm_config_from_args(algo, args)
     defense = _config_from_args(DefenseConfig, args, dest_prefix="defense_")
+    if defense.kind == "none":  # a defense setting without a defense would be silently ignored
+        given = [f.name for f in dataclasses.fields(DefenseConfig)
+                 if f.name != "kind" and getattr(args, "defense_" + f.name) is not None]
+        if given:
+            from orad.errors import ConfigError
+
+            flags = {"attack": "--defense-attack", "lam": "--lam", "eps": "--defense-eps", "steps": "--defense-steps",
+                     "step_size": "--defense-step-size", "actor_target": "--defense-actor-target"}
+            raise ConfigError(f"{', '.join(flags.get(n, n) for n in given)} only appl"
+                              f"{'ies' if len(given) == 1 else 'y'} with --defense critic or --defense actor")
     seeds = args.seeds if args.seeds is not None else ((args.seed,) if args.seed is not None else None)
     overrides = {"algo_config": algo_config, "defense": defense, "algo": algo.name}
     if seeds is not None:

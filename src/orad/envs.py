@@ -8,8 +8,12 @@ mujoco-py; on v5 they are only approximate, which is why v5 references of our ow
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from orad.errors import ConfigError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @dataclass(frozen=True)

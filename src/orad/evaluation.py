@@ -18,6 +18,7 @@ import numpy as np
 from orad.attacks import AttackConfig, AttackModel, make_attack
 from orad.envs import make_env
 from orad.errors import ConfigError
+from orad.faults import kill_point
 from orad.policy import Policy
 from orad.scores import normalized_score, reference_returns
 
@@ -125,6 +126,7 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     lengths = np.zeros((n_seeds, episodes), np.int64)
     alive = np.ones((n_seeds, episodes), bool)
     for t in range(horizon):
+        kill_point("evaluation.step")
         actions, deviation = act(obs, t)  # finished episodes keep their last obs: fixed shapes, one compile
         max_perturbation = max(max_perturbation, deviation)
         for s, e in zip(*np.nonzero(alive)):

@@ -199,7 +199,7 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     obs_dim, act_dim = policy.env.obs_dim, policy.env.act_dim
     template = jax.vmap(lambda k: _q_net(config).init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"])(
         jax.random.split(jax.random.key(0), len(policy.seeds)))
-    if path.is_file():
+    if path.is_file() and path.with_suffix(".json").is_file():  # the parameters are written last
         return checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
         f"{config.fit_steps} TD steps (cached in {path.parent})")
@@ -207,8 +207,10 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     params, td_errors, relative = fit(policy, buffers, config, seed)
     info = {"config": asdict(config), "td_error_per_chunk": td_errors.tolist(),
             "relative_td_error_per_chunk": relative.tolist(), "seed": seed}
-    checkpoint.save(path, params, {"seed": seed})
     from orad import fileio
+    from orad.faults import kill_point
 
     fileio.write_json(path.with_suffix(".json"), info)
+    kill_point("robust_critic.between_files")
+    checkpoint.save(path, params, {"seed": seed})  # last: its presence means the cache is complete
     return params, info

@@ -13,7 +13,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from orad.data.dataset import FLAG_KEYS, Dataset, derive_next_observations, from_arrays
+from orad.data.dataset import FLAG_KEYS, Dataset, check_claimed_arrays, derive_next_observations, from_arrays
 from orad.errors import DatasetError
 from orad.fileio import atomic_path
 
@@ -54,14 +54,15 @@ def read(path: str | os.PathLike, env: str | None = None) -> Dataset:
             missing = [k for k in REQUIRED_KEYS if k not in f]
             if missing:
                 raise DatasetError(f"{source}: missing key(s) {', '.join(missing)}")
-            arrays = {}
+            items = {}
             for key in (*REQUIRED_KEYS, "next_observations"):
                 if key not in f:
                     continue
-                item = f[key]
-                if not isinstance(item, h5py.Dataset):
+                items[key] = f[key]
+                if not isinstance(items[key], h5py.Dataset):
                     raise DatasetError(f"{source}: '{key}' is a group, expected an array")
-                arrays[key] = item[()]
+            check_claimed_arrays(source, {k: (item.shape or (), item.dtype) for k, item in items.items()})
+            arrays = {k: item[()] for k, item in items.items()}
             metadata = _read_metadata(f)
     except DatasetError:
         raise

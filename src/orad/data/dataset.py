@@ -10,6 +10,8 @@ Conventions (those of D4RL's `qlearning_dataset`, made explicit):
 
 from __future__ import annotations
 
+import os
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -106,14 +108,38 @@ class Dataset:
             )
 
 
+def memory_bytes() -> int:
+    """This machine's physical memory (a generous 64 GiB where it cannot be read)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, ValueError, OSError):
+        return 64 << 30
+
+
+def check_claimed_arrays(source: str, claims: dict[str, tuple[tuple[int, ...], np.dtype]],
+                         numeric: set[str] | None = None) -> None:
+    """Refuse, before anything is read, arrays whose header claims a non-numeric dtype or more bytes than half
+    this machine's memory: a damaged or hostile header is a clear error, never an allocation failure or a
+    machine swapping itself to death. `numeric`: the names that must hold numbers (default: all)."""
+    total = 0
+    for name, (shape, dtype) in claims.items():
+        dtype = np.dtype(dtype)
+        if (numeric is None or name in numeric) and dtype.kind not in "biuf":
+            raise DatasetError(f"{source}: '{name}' has dtype {dtype}; expected numbers or booleans")
+        total += int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+    if total > memory_bytes() // 2:
+        raise DatasetError(f"{source}: its arrays claim {total / 2**30:.1f} GiB, more than half of this machine's "
+                           f"{memory_bytes() / 2**30:.0f} GiB of memory; refusing to read it (damaged header?)")
+
+
 def _as_float32(name: str, array: np.ndarray, source: str) -> np.ndarray:
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise DatasetError(f"{source}: '{name}' has dtype {array.dtype}; expected a floating-point array")
+        raise DatasetError(f"{source + ': ' if source else ''}'{name}' has dtype {array.dtype}; expected a floating-point array")
     array = np.asarray(array, dtype=np.float32)
     bad = ~np.isfinite(array)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise DatasetError(f"{source}: '{name}' holds {int(bad.sum())} NaN or infinite values (first at row {row})")
+        raise DatasetError(f"{source + ': ' if source else ''}'{name}' holds {int(bad.sum())} NaN or infinite values (first at row {row})")
     return array
 
 
@@ -121,9 +147,9 @@ def _as_flags(name: str, array: np.ndarray, source: str) -> np.ndarray:
     if array.dtype == np.bool_:
         return array
     if not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise DatasetError(f"{source}: '{name}' has dtype {array.dtype}; expected booleans (or 0/1)")
+        raise DatasetError(f"{source + ': ' if source else ''}'{name}' has dtype {array.dtype}; expected booleans (or 0/1)")
     if not np.isin(array, (0, 1)).all():
-        raise DatasetError(f"{source}: '{name}' must hold only 0/1 (or True/False) values")
+        raise DatasetError(f"{source + ': ' if source else ''}'{name}' must hold only 0/1 (or True/False) values")
     return array.astype(bool)
 
 
@@ -171,9 +197,11 @@ def derive_next_observations(arrays: dict[str, np.ndarray]) -> dict[str, np.ndar
     are dropped, as is the last row; the row before a dropped timeout becomes the episode's last row and is
     flagged as a timeout (truncation), keeping episode boundaries without ever marking it terminal.
     """
-    obs = np.asarray(arrays["observations"])
-    terminals = np.asarray(arrays["terminals"]).astype(bool).reshape(-1)
-    timeouts = np.asarray(arrays["timeouts"]).astype(bool).reshape(-1)
+    # every value is checked before rows are dropped: a NaN in a dropped row still means a damaged file
+    arrays = {**arrays, **{k: _as_float32(k, np.asarray(arrays[k]), "") for k in ("observations", "actions", "rewards")}}
+    obs = arrays["observations"]
+    terminals = _as_flags("terminals", np.asarray(arrays["terminals"]), "").reshape(-1)
+    timeouts = _as_flags("timeouts", np.asarray(arrays["timeouts"]), "").reshape(-1)
     n = len(terminals)
     if n < 2:
         raise DatasetError("too few rows to derive next_observations (need at least 2)")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from orad.data.dataset import Dataset, derive_next_observations, from_arrays
+from orad.data.dataset import Dataset, check_claimed_arrays, derive_next_observations, from_arrays
 from orad.errors import DatasetError
 from orad.fileio import atomic_path
 
@@ -19,6 +19,8 @@ def read(path: str | os.PathLike, env: str | None = None) -> Dataset:
     if not path.is_file():
         raise DatasetError(f"{source}: no such file")
     try:
+        claims = _claims(path)
+        check_claimed_arrays(source, claims, numeric=set(claims) - {"env"})
         with np.load(path, allow_pickle=False) as f:
             arrays = {k: f[k] for k in f.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
@@ -34,6 +36,20 @@ def read(path: str | os.PathLike, env: str | None = None) -> Dataset:
         except (DatasetError, IndexError, ValueError) as err:
             raise DatasetError(f"{source}: {err}") from None
     return from_arrays(arrays, source, env=env)
+
+
+def _claims(path: Path) -> dict:
+    """{name: (shape, dtype)} from each member's .npy header, read without reading (or allocating) the data."""
+    claims = {}
+    with zipfile.ZipFile(path) as archive:
+        for member in archive.namelist():
+            with archive.open(member) as stream:
+                version = np.lib.format.read_magic(stream)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(stream)
+            claims[member.removesuffix(".npy")] = (shape, dtype)
+    return claims
 
 
 def write(path: str | os.PathLike, dataset: Dataset) -> Path:

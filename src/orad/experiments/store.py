@@ -23,6 +23,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from orad.errors import ConfigError
+from orad.faults import kill_point
 from orad.experiments.spec import TrainJob
 
 SCHEMA = """
@@ -90,6 +91,7 @@ class Store:
                 return store._db
 
             def __exit__(self, kind, value, tb):
+                kill_point("store.before_commit")
                 store._db.execute("COMMIT" if kind is None else "ROLLBACK")
                 return False
 
