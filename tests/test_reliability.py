@@ -95,6 +95,21 @@ def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_
     assert json.loads(_main.out)["results"] == fitted
 
 
+def test_a_diverging_run_stops_with_its_last_good_checkpoint_kept_then_resumes_from_it(
+        small_dataset_path, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    command = ["train", "--dataset", str(small_dataset_path), "--steps", "1000", "--log-every", "250",
+               "--checkpoint-every", "500", "--out", str(out), "--no-progress"]
+    monkeypatch.setenv("ORAD_NAN_AT_STEP", "750")
+    code, err = _main(command)
+    assert code == 2 and "training diverged: critic_loss = nan for seed 0 by step 750" in err, err
+    assert "the last good checkpoint (step 500) is kept" in err
+    assert not (out / "policy.msgpack").exists() and not (out / "result.json").exists()
+    monkeypatch.delenv("ORAD_NAN_AT_STEP")
+    code, err = _main(command)
+    assert code == 0 and "from step 500/1000" in err, err
+
+
 WRITER = textwrap.dedent("""
     import sys
     from orad.experiments.spec import TrainJob

@@ -1,4 +1,5 @@
-"""Fault injection for the reliability tests: SIGKILL this process at a named point of its work.
+"""Fault injection for the reliability tests: SIGKILL this process at a named point of its work, or make
+training look diverged from a given step.
 
     ORAD_KILL_AT=fileio.before_rename:2 orad data build ...   # killed just before the 2nd atomic rename
 
@@ -26,3 +27,10 @@ def kill_point(name: str) -> None:
     _hits[name] += 1
     if _hits[name] == int(nth or 1):
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+def diverges_by(step: int) -> bool:
+    """Whether the tests ask training to look diverged from this step on ($ORAD_NAN_AT_STEP): the divergence
+    handling (stop, message, last good checkpoint kept) is then exercised on real training."""
+    target = os.environ.get("ORAD_NAN_AT_STEP")
+    return bool(target) and step >= int(target)

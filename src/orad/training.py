@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad import __version__, checkpoint, fileio, jaxsetup, replay
+from orad import __version__, checkpoint, faults, fileio, jaxsetup, replay
 from orad.algos import Algorithm, get_algorithm
 from orad.data.dataset import Dataset
 from orad.defenses import NO_DEFENSE, Defense, DefenseConfig, make_defense
@@ -224,6 +224,8 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
             new_state, metrics = train_chunk(state, data, n // per_update)
             metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
             seconds = time.perf_counter() - started
+            if faults.diverges_by(step + n):
+                metrics = {**metrics, "critic_loss": np.full_like(metrics["critic_loss"], np.nan)}
             _check_finite(metrics, step + n, config.seeds, run, checkpoint_step)
             state, step, elapsed = new_state, step + n, elapsed + seconds
             last_metrics = [
