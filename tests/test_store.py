@@ -83,6 +83,21 @@ def test_a_running_job_of_a_live_worker_is_not_taken(tmp_path):
     assert store.claim() is None
 
 
+def test_a_remote_workers_job_is_handed_out_again_only_when_its_heartbeat_is_stale(tmp_path):
+    import sqlite3
+
+    from orad.experiments.store import STALE_S
+
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs[:1]))
+    key = store.claim(worker="other-host:123").key
+    store.beat(key, worker="other-host:123")
+    assert store.claim() is None  # reported just now: alive
+    with sqlite3.connect(tmp_path / "results.sqlite") as db:
+        db.execute("UPDATE runs SET started=?, heartbeat=?", (time.time() - 2 * STALE_S,) * 2)
+    assert store.claim().key == key  # silent for longer than STALE_S: taken for dead
+
+
 def test_evaluations_are_recorded_once_per_attack_and_eps(tmp_path):
     store = Store(tmp_path / "results.sqlite")
     store.add_jobs("t", list(SPEC.jobs[:1]))

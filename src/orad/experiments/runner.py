@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -89,12 +90,30 @@ def _worker_loop(spec: ExperimentSpec, store_path: str) -> None:
     """Claim jobs from the store and run them until none is left (the loop of every backend's workers)."""
     store = Store(store_path)
     while (job := store.claim()) is not None:
+        beating = _heartbeat(store_path, job.key)
         try:
             execute_job(job, spec, store, Path(store_path))
         except OradError as err:
             store.fail(job.key, str(err))
         except Exception:  # a bug or a crash in one job must not stop the sweep; the store keeps the trace
             store.fail(job.key, traceback.format_exc(limit=5))
+        finally:
+            beating.set()
+
+
+def _heartbeat(store_path: str, key: str, every_s: float = 60.0) -> threading.Event:
+    """Report to the store every minute, from a thread with its own connection, that this worker still runs
+    `key` (what tells a live worker on another host from a dead one); set the returned event to stop."""
+    stop = threading.Event()
+
+    def beat():
+        store = Store(store_path)
+        while not stop.wait(every_s):
+            store.beat(key)
+        store.close()
+
+    threading.Thread(target=beat, daemon=True, name=f"heartbeat-{key}").start()
+    return stop
 
 
 def _die_with_parent() -> None:

@@ -3,11 +3,14 @@
 Crash safety comes from SQLite's transactions: a row changes state only inside a committed transaction, so a
 runner killed at any moment leaves every row either as it was or fully updated. Workers claim jobs with
 `BEGIN IMMEDIATE` (one writer at a time), so two runners on one store never take the same job; a job whose
-worker died (its process is gone) is handed out again, and its training resumes from its own checkpoint.
+worker died is handed out again, and its training resumes from its own checkpoint. "Died" means: on this
+host, its process is gone; on another host (a Ray cluster), it has not reported for STALE_S seconds (workers
+report every minute).
 
     runs   key (the job's hash) | spec | label | config (JSON) | seed | status pending/running/done/failed |
            attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
-           curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one)
+           curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one) |
+           heartbeat (last report of the worker running it)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
            wall_clock_s | protocol (JSON: episodes, PGD steps, step size)  -- one row per (run, attack, eps)
 """
@@ -31,7 +34,7 @@ CREATE TABLE IF NOT EXISTS runs (
     key TEXT PRIMARY KEY, spec TEXT NOT NULL, label TEXT NOT NULL, config TEXT NOT NULL, seed INTEGER NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
     attempts INTEGER NOT NULL DEFAULT 0, worker TEXT, started REAL, finished REAL,
-    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT
+    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT, heartbeat REAL
 );
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
@@ -46,13 +49,17 @@ def this_worker() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _alive(worker: str | None) -> bool:
-    """Whether a worker of this host is still running (workers of other hosts are assumed alive)."""
+STALE_S = 300.0  # a worker on another host that has not reported for this long is taken for dead
+
+
+def _alive(worker: str | None, last_seen: float | None) -> bool:
+    """Whether a job's worker is still running: on this host, whether its process exists; on another host
+    (a Ray cluster), whether it has reported (claim or heartbeat) within STALE_S seconds."""
     if not worker or ":" not in worker:
         return False
     host, pid = worker.rsplit(":", 1)
     if host != socket.gethostname():
-        return True
+        return last_seen is not None and time.time() - last_seen < STALE_S
     try:
         os.kill(int(pid), 0)
     except (ProcessLookupError, ValueError):
@@ -72,7 +79,8 @@ class Store:
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.executescript(SCHEMA)
             # stores written by earlier versions: add the columns they lack
-            for table, column, kind in (("runs", "curve", "TEXT"), ("evals", "protocol", "TEXT NOT NULL DEFAULT ''")):
+            for table, column, kind in (("runs", "curve", "TEXT"), ("runs", "heartbeat", "REAL"),
+                                        ("evals", "protocol", "TEXT NOT NULL DEFAULT ''")):
                 if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
                     self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
         except (sqlite3.DatabaseError, OSError) as err:
@@ -111,17 +119,24 @@ class Store:
         """Mark one pending job (or one whose worker died) as running for `worker`; None when none is left."""
         worker = worker or this_worker()
         with self._transaction() as db:
-            rows = db.execute("SELECT key, config, status, worker FROM runs WHERE status IN ('pending', 'running') "
-                              "ORDER BY rowid").fetchall()
+            rows = db.execute("SELECT key, config, status, worker, MAX(COALESCE(started, 0), COALESCE(heartbeat, 0)) "
+                              "AS seen FROM runs WHERE status IN ('pending', 'running') ORDER BY rowid").fetchall()
             for row in rows:
                 if keys is not None and row["key"] not in keys:
                     continue
-                if row["status"] == "running" and _alive(row["worker"]):
+                if row["status"] == "running" and _alive(row["worker"], row["seen"]):
                     continue
-                db.execute("UPDATE runs SET status='running', worker=?, started=?, attempts=attempts+1 WHERE key=?",
-                           (worker, time.time(), row["key"]))
+                now = time.time()
+                db.execute("UPDATE runs SET status='running', worker=?, started=?, heartbeat=?, attempts=attempts+1 "
+                           "WHERE key=?", (worker, now, now, row["key"]))
                 return TrainJob(**json.loads(row["config"]))
         return None
+
+    def beat(self, key: str, worker: str | None = None) -> None:
+        """Report that `worker` is still running `key` (see STALE_S)."""
+        with self._transaction() as db:
+            db.execute("UPDATE runs SET heartbeat=? WHERE key=? AND worker=? AND status='running'",
+                       (time.time(), key, worker or this_worker()))
 
     def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str,
                curve: list[tuple[int, float, float]] | None = None) -> None:
