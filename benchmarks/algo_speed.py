@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from datetime import date
@@ -23,8 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report import write_section  # noqa: E402
-from td3bc_speed import cpu_name  # noqa: E402
+from common import cpu_name, measure_d3rlpy, write_section  # noqa: E402
 
 # Gradient steps per timed repeat: a few seconds each on this machine.
 STEPS = {"td3bc": 2000, "cql": 200, "bcq": 200}
@@ -62,20 +60,6 @@ def measure(name: str, overrides: dict, defense: str, steps: int, repeats: int) 
         state, _ = jax.block_until_ready(chunk(state, data, n_updates))
         rates.append(steps / (time.perf_counter() - started))
     return sorted(rates)[len(rates) // 2]
-
-
-def measure_d3rlpy(name: str, steps: int) -> dict | None:
-    python = ROOT / ".venv-d3rlpy" / "bin" / "python"
-    if not python.exists():
-        return None
-    from orad.data import load_dataset
-    from orad.data.npz import write
-
-    dataset, _ = load_dataset("hopper-standin")
-    path = write(ROOT / "runs" / "bench" / "hopper-standin.npz", dataset)
-    out = subprocess.run([str(python), str(ROOT / "benchmarks" / "peer_d3rlpy.py"), "--data", str(path),
-                          "--steps", str(steps), "--algo", name], capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:

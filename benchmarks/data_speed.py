@@ -24,8 +24,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report import write_section  # noqa: E402
-from td3bc_speed import cpu_name  # noqa: E402
+from common import cpu_name, write_section  # noqa: E402
 
 
 def sac_steps_per_s(workdir: Path, steps: int = 8000) -> float:

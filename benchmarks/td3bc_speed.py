@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from report import write_section  # noqa: E402
+from common import cpu_name, measure_d3rlpy, write_section  # noqa: E402
 
 
 def measure_orad(seeds: int, steps: int, repeats: int) -> float:
@@ -82,30 +81,6 @@ def two_pinned_processes(steps: int, repeats: int) -> float:
     return sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["updates_per_s"] for p in procs)
 
 
-def measure_d3rlpy(steps: int) -> dict | None:
-    python = ROOT / ".venv-d3rlpy" / "bin" / "python"
-    if not python.exists():
-        return None
-    from orad.data import load_dataset
-    from orad.data.npz import write
-
-    dataset, _ = load_dataset("hopper-standin")
-    path = write(ROOT / "runs" / "bench" / "hopper-standin.npz", dataset)
-    out = subprocess.run([str(python), str(ROOT / "benchmarks" / "peer_d3rlpy.py"), "--data", str(path),
-                          "--steps", str(steps)], capture_output=True, text=True, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2000, help="gradient steps per timed repeat")
@@ -124,7 +99,7 @@ def main() -> None:
         "orad_5_seeds_vmapped": measure_orad(5, args.steps, args.repeats),
         "orad_2_pinned_processes": two_pinned_processes(args.steps, args.repeats),
     }
-    peer = measure_d3rlpy(args.steps)
+    peer = measure_d3rlpy("td3bc", args.steps)
     gflops = matmul_gflops()
     flops = td3bc_flops_per_update(11, 3)
     floor = gflops * 1e9 / flops

@@ -81,6 +81,13 @@ class TanhGaussianActor(nn.Module):
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
+def tanh_gaussian_act_dim(actor_params) -> int:
+    """The action size of TanhGaussianActor parameters (the last layer outputs mean and log_std)."""
+    import jax
+
+    return jax.tree.leaves(actor_params)[-1].shape[-1] // 2
+
+
 def tanh_gaussian_sample(mean: jnp.ndarray, log_std: jnp.ndarray, key) -> tuple[jnp.ndarray, jnp.ndarray]:
     """Reparameterized sample a = tanh(mean + std * eps) and its log-density (change of variables included)."""
     import jax

@@ -31,7 +31,7 @@ from flax import struct
 
 from orad import defenses, replay
 from orad.defenses import NO_DEFENSE, Defense
-from orad.nets import CriticEnsemble, TanhGaussianActor, tanh_gaussian_sample
+from orad.nets import CriticEnsemble, TanhGaussianActor, tanh_gaussian_act_dim, tanh_gaussian_sample
 from orad.options import option
 
 
@@ -85,13 +85,9 @@ def init(config: CQLConfig, key: jax.Array, obs_dim: int, act_dim: int) -> CQLSt
     )
 
 
-def _act_dim(actor_params: Any) -> int:
-    return jax.tree.leaves(actor_params)[-1].shape[-1] // 2  # the last layer outputs mean and log_std
-
-
 def attack_actor(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """The deterministic action tanh(mean(s))."""
-    mean, _ = TanhGaussianActor(config.hidden, _act_dim(actor_params)).apply({"params": actor_params}, obs)
+    mean, _ = TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params)).apply({"params": actor_params}, obs)
     return jnp.tanh(mean)
 
 
@@ -116,7 +112,7 @@ def q_value(config: CQLConfig, critic_params: Any, obs: jnp.ndarray, action: jnp
 
 def _policy_samples(config: CQLConfig, actor_params, obs, key, n: int):
     """n samples of pi(.|s) per state and their log-densities: (n, B, act_dim), (n, B); no gradient."""
-    actor_net = TanhGaussianActor(config.hidden, _act_dim(actor_params))
+    actor_net = TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params))
     mean, log_std = actor_net.apply({"params": actor_params}, obs)
     keys = jax.random.split(key, n)
     actions, log_probs = jax.vmap(lambda k: tanh_gaussian_sample(mean, log_std, k))(keys)

@@ -20,7 +20,7 @@ import optax
 from flax import struct
 
 from orad import replay
-from orad.nets import CriticEnsemble, TanhGaussianActor, tanh_gaussian_sample
+from orad.nets import CriticEnsemble, TanhGaussianActor, tanh_gaussian_act_dim, tanh_gaussian_sample
 from orad.options import option
 
 
@@ -65,13 +65,9 @@ def init(config: SACConfig, key: jax.Array, obs_dim: int, act_dim: int) -> SACSt
                     rng=rng, step=jnp.zeros((), jnp.int32))
 
 
-def act_dim_of(actor_params: Any) -> int:
-    return jax.tree.leaves(actor_params)[-1].shape[-1] // 2  # the last layer outputs mean and log_std
-
-
 def gaussian_params(config: SACConfig, actor_params: Any, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(mean, log_std) of the pre-tanh Gaussian."""
-    return TanhGaussianActor(config.hidden, act_dim_of(actor_params)).apply({"params": actor_params}, obs)
+    return TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params)).apply({"params": actor_params}, obs)
 
 
 def sample_action(config: SACConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array):

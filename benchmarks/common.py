@@ -1,0 +1,55 @@
+"""What every benchmark shares: the machine's name, the d3rlpy peer run, and rewriting one marked section of
+docs/BENCHMARKS.md (leaving the other benchmarks' sections as they are)."""
+
+from __future__ import annotations
+
+import json
+import platform
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+HEADER = """# Benchmarks
+
+Every row is produced by a script in `benchmarks/`; each section names its command, machine and date.
+Rerun a script to refresh its section (the others are left untouched).
+"""
+
+
+def write_section(path: Path, key: str, title: str, body: str) -> None:
+    text = path.read_text() if path.exists() else HEADER
+    begin, end = f"<!-- begin {key} -->", f"<!-- end {key} -->"
+    section = f"{begin}\n## {title}\n\n{body.strip()}\n{end}"
+    pattern = re.compile(re.escape(begin) + r".*?" + re.escape(end), re.S)
+    text = pattern.sub(lambda _: section, text) if pattern.search(text) else text.rstrip() + "\n\n" + section + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def measure_d3rlpy(algo: str, steps: int, threads: int = 2) -> dict | None:
+    """d3rlpy's updates/s for `algo` on the same data and batch size (peer_d3rlpy.py inside .venv-d3rlpy, made
+    by `make peer-venv`); None when that environment is missing."""
+    python = ROOT / ".venv-d3rlpy" / "bin" / "python"
+    if not python.exists():
+        return None
+    from orad.data import load_dataset
+    from orad.data.npz import write
+
+    dataset, _ = load_dataset("hopper-standin")
+    path = write(ROOT / "runs" / "bench" / "hopper-standin.npz", dataset)
+    out = subprocess.run([str(python), str(ROOT / "benchmarks" / "peer_d3rlpy.py"), "--data", str(path),
+                          "--steps", str(steps), "--algo", algo, "--threads", str(threads)],
+                         capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
