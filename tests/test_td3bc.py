@@ -123,3 +123,27 @@ def test_vmapped_seeds_equal_separate_runs():
             np.testing.assert_allclose(a[i], b[0], rtol=1e-5, atol=1e-6)
     first = jax.tree.leaves(together.actor)[0]
     assert not np.allclose(first[0], first[1])  # different seeds really differ
+
+
+def test_lambdas_and_seeds_vmapped_as_one_program_equal_separate_runs():
+    """The GPU path for a lambda grid: members (lambda, seed) in one program, each as if trained alone."""
+    import jax.numpy as jnp
+
+    from orad.defenses import DefenseConfig, make_defense
+
+    algo = get_algorithm("td3bc")
+    data = _data()
+    bounds = jnp.full((OBS,), -3.0), jnp.full((OBS,), 3.0)
+    members = [(0.1, 0), (0.1, 1), (10.0, 0), (10.0, 1)]
+    grid = make_train_chunk(algo, CONFIG, make_defense(DefenseConfig(kind="critic"), algo, CONFIG, *bounds))
+    together, metrics = grid(init_state(algo, CONFIG, tuple(s for _, s in members), OBS, ACT), data, 4,
+                             jnp.asarray([lam for lam, _ in members]))
+    for i, (lam, seed) in enumerate(members):
+        alone_chunk = make_train_chunk(
+            algo, CONFIG, make_defense(DefenseConfig(kind="critic", lam=lam), algo, CONFIG, *bounds))
+        alone, alone_metrics = alone_chunk(init_state(algo, CONFIG, (seed,), OBS, ACT), data, 4)
+        for a, b in zip(jax.tree.leaves(together.critic), jax.tree.leaves(alone.critic)):
+            np.testing.assert_allclose(a[i], b[0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(metrics["defense_penalty"][i], alone_metrics["defense_penalty"][0], rtol=1e-5)
+    critic = jax.tree.leaves(together.critic)[0]
+    assert not np.allclose(critic[0], critic[2], atol=1e-6)  # the lambdas really differ

@@ -146,17 +146,25 @@ def init_state(algo: Algorithm, algo_config, seeds, obs_dim: int, act_dim: int):
 
 
 def make_train_chunk(algo: Algorithm, algo_config, defense: Defense = NO_DEFENSE):
-    """jit(vmap over seeds(scan of `n_updates` updates)) -> (state, per-seed metrics averaged over the chunk)."""
+    """jit(vmap over members(scan of `n_updates` updates)) -> (state, per-member metrics averaged over the chunk).
 
-    def chunk(state, data, n_updates: int):
-        def one_seed(seed_state):
+    A member is one seed's state (leading axis of `state`). `lams`, when given, is one defense weight per
+    member: runs that differ only in lambda and seed then train as one program (the GPU path, where a wide
+    vmap fills the device), with the numbers each would give alone."""
+
+    def chunk(state, data, n_updates: int, lams=None):
+        def one_member(member_state, lam):
+            member_defense = defense if lam is None else defense._replace(lam=lam)
+
             def body(s, _):
-                return algo.update(algo_config, s, data, defense)
+                return algo.update(algo_config, s, data, member_defense)
 
-            seed_state, metrics = jax.lax.scan(body, seed_state, None, length=n_updates)
-            return seed_state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
+            member_state, metrics = jax.lax.scan(body, member_state, None, length=n_updates)
+            return member_state, jax.tree.map(lambda m: m.mean(axis=0), metrics)
 
-        return jax.vmap(one_seed)(state)
+        if lams is None:
+            return jax.vmap(lambda s: one_member(s, None))(state)
+        return jax.vmap(one_member)(state, lams)
 
     return jax.jit(chunk, static_argnums=2)
 
