@@ -22,7 +22,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cpu_name, measure_d3rlpy, write_section  # noqa: E402
+from common import cpu_name, flops_per_step, matmul_gflops, measure_d3rlpy, write_section  # noqa: E402
 
 # Gradient steps per timed repeat: a few seconds each on this machine.
 STEPS = {"td3bc": 2000, "cql": 200, "bcq": 200}
@@ -36,7 +36,8 @@ ROWS = [
 ]
 
 
-def measure(name: str, overrides: dict, defense: str, steps: int, repeats: int) -> float:
+def measure(name: str, overrides: dict, defense: str, steps: int, repeats: int) -> tuple[float, float]:
+    """(critic steps per second, FLOPs per critic step as XLA counts them)."""
     import jax
 
     from orad.algos import get_algorithm
@@ -53,13 +54,14 @@ def measure(name: str, overrides: dict, defense: str, steps: int, repeats: int) 
     chunk = make_train_chunk(algo, config, make_defense(DefenseConfig(kind=defense), algo, config, lower, upper))
     state = init_state(algo, config, (0,), dataset.obs_dim, dataset.act_dim)
     n_updates = steps // algo.steps_per_update(config)
+    flops = flops_per_step(chunk, state, data, algo, config)
     state, _ = jax.block_until_ready(chunk(state, data, n_updates))  # compile + warm-up
     rates = []
     for _ in range(repeats):
         started = time.perf_counter()
         state, _ = jax.block_until_ready(chunk(state, data, n_updates))
         rates.append(steps / (time.perf_counter() - started))
-    return sorted(rates)[len(rates) // 2]
+    return sorted(rates)[len(rates) // 2], flops
 
 
 def main() -> None:
@@ -78,11 +80,15 @@ def main() -> None:
     peers: dict[str, dict | None] = {}
     for label, name, overrides, compare in rows:
         steps = max(2, int(STEPS[name] * args.scale)) // 2 * 2
-        rates = {d: measure(name, overrides, d, steps, args.repeats) for d in ("none", "critic", "actor")}
+        measured = {d: measure(name, overrides, d, steps, args.repeats) for d in ("none", "critic", "actor")}
+        rates = {d: rate for d, (rate, _) in measured.items()}
+        rates["flops"] = {d: flops for d, (_, flops) in measured.items()}
         if compare and not args.no_peer:
             peers[name] = measure_d3rlpy(name, max(100, steps // 2))
         results.append({"label": label, "algo": name, **rates, "d3rlpy": peers.get(name) if compare else None})
         print(json.dumps(results[-1]), flush=True)
+    gflops = matmul_gflops()
+    print(json.dumps({"matmul_gflops": gflops}))
     if args.no_write:
         return
 
@@ -107,6 +113,24 @@ def main() -> None:
             f"| {r['none'] / r['critic']:.2f}x | {r['none'] / r['actor']:.2f}x "
             f"| {f'{peer:.1f}' if peer else '-'} | {versus} |"
         )
+    lines += [
+        "",
+        f"Fraction of the arithmetic floor: the FLOPs of one critic step as XLA counts them on the compiled update "
+        f"(matmuls and element-wise work) at this machine's measured float32 matmul rate, {gflops:.0f} GFLOP/s "
+        "(a 256x256x256 product, best of 5). d3rlpy's row uses orad's FLOP count of the same method.",
+        "",
+        "| algorithm | GFLOP per step (none / critic / actor) | floor updates/s (none) | no defense | critic defense "
+        "| actor defense | d3rlpy |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        floor = {d: gflops * 1e9 / r["flops"][d] for d in ("none", "critic", "actor")}
+        peer = r["d3rlpy"]["updates_per_s"] if r["d3rlpy"] else None
+        peer_share = f"{100 * peer / floor['none']:.0f}%" if peer else "-"
+        kinds = ("none", "critic", "actor")
+        lines.append(f"| {r['label']} | " + " / ".join(f"{r['flops'][d] / 1e9:.2f}" for d in kinds)
+                     + f" | {floor['none']:.0f} | " + " | ".join(f"{100 * r[d] / floor[d]:.0f}%" for d in kinds)
+                     + f" | {peer_share} |")
     lines += [
         "",
         "Updates/s are critic gradient steps per second; cost = undefended rate / defended rate. d3rlpy updates "

@@ -54,13 +54,14 @@ def main() -> None:
         "Command: `.venv/bin/python benchmarks/attack_speed.py` (10 episodes x up to 1000 steps, 1 seed, "
         "eps 0.05, PGD 5 steps of 0.01, compile excluded)",
         "",
-        "| evaluation | seconds | mean episode length | ms per batched step | vs clean (per step) | target |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| evaluation | seconds | episodes/s | mean episode length | ms per batched step | vs clean (per step) "
+        "| target |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     per_step = {a: 1000 * times[a] / steps[a] for a in times}
     for attack, seconds in times.items():
-        lines.append(f"| {attack} | {seconds:.2f} | {lengths[attack]:.0f} | {per_step[attack]:.2f} | "
-                     f"{per_step[attack] / per_step['clean']:.2f}x | {'-' if attack == 'clean' else '<= 2x'} |")
+        lines.append(f"| {attack} | {seconds:.2f} | {10 / seconds:.2f} | {lengths[attack]:.0f} | {per_step[attack]:.2f} "
+                     f"| {per_step[attack] / per_step['clean']:.2f}x | {'-' if attack == 'clean' else '<= 2x'} |")
     lines += [
         "",
         f"Robust critic Q_R, once per policy (cached): examination {config.transitions} transitions "

@@ -7,6 +7,7 @@ import json
 import platform
 import re
 import subprocess
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,3 +54,27 @@ def measure_d3rlpy(algo: str, steps: int, threads: int = 2) -> dict | None:
                           "--steps", str(steps), "--algo", algo, "--threads", str(threads)],
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def matmul_gflops(n: int = 256, reps: int = 400) -> float:
+    """This machine's float32 matmul rate (GFLOP/s, best of 5) on n x n products: the arithmetic floor's rate."""
+    import jax
+    import jax.numpy as jnp
+
+    a, b = jnp.ones((n, n)) * 0.01, jnp.ones((n, n)) * 0.01
+    loop = jax.jit(lambda a, b: jax.lax.fori_loop(0, reps, lambda i, x: (x @ b) * 0.5, a))
+    loop(a, b).block_until_ready()
+    best = float("inf")
+    for _ in range(5):
+        started = time.perf_counter()
+        loop(a, b).block_until_ready()
+        best = min(best, time.perf_counter() - started)
+    return 2 * n**3 * reps / best / 1e9
+
+
+def flops_per_step(chunk, state, data, algo, algo_config) -> float:
+    """FLOPs of one critic gradient step, counted by XLA on the compiled update (a scan body is counted once,
+    so a 1-update chunk gives one update's cost), divided by the critic steps an update performs."""
+    analysis = chunk.lower(state, data, 1).compile().cost_analysis()
+    analysis = analysis[0] if isinstance(analysis, list) else analysis
+    return float(analysis["flops"]) / algo.steps_per_update(algo_config)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cpu_name, measure_d3rlpy, write_section  # noqa: E402
+from common import cpu_name, matmul_gflops, measure_d3rlpy, write_section  # noqa: E402
 
 
 def measure_orad(seeds: int, steps: int, repeats: int) -> float:
@@ -46,21 +46,6 @@ def measure_orad(seeds: int, steps: int, repeats: int) -> float:
         state, _ = jax.block_until_ready(chunk(state, data, n_updates))
         rates.append(steps * seeds / (time.perf_counter() - started))
     return sorted(rates)[len(rates) // 2]
-
-
-def matmul_gflops(n: int = 256, reps: int = 400) -> float:
-    import jax
-    import jax.numpy as jnp
-
-    a, b = jnp.ones((n, n)) * 0.01, jnp.ones((n, n)) * 0.01
-    loop = jax.jit(lambda a, b: jax.lax.fori_loop(0, reps, lambda i, x: (x @ b) * 0.5, a))
-    loop(a, b).block_until_ready()
-    best = float("inf")
-    for _ in range(5):
-        started = time.perf_counter()
-        loop(a, b).block_until_ready()
-        best = min(best, time.perf_counter() - started)
-    return 2 * n**3 * reps / best / 1e9
 
 
 def td3bc_flops_per_update(obs: int, act: int, hidden: int = 256, batch: int = 256) -> float:
