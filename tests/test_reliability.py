@@ -79,6 +79,8 @@ def test_training_killed_while_writing_a_checkpoint_resumes_to_the_uninterrupted
 def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_run_again(trained_run, tmp_path):
     run = tmp_path / "run"
     subprocess.run(["cp", "-r", str(trained_run), str(run)], check=True)
+    for made_by_other_tests in ("attacks", "robust_critic"):  # reports and Q_R caches of test_attacks
+        subprocess.run(["rm", "-rf", str(run / made_by_other_tests)], check=True)
     attack = ("attack", str(run), "--attacks", "clean,critic", "--episodes", "2", "--json", "--quiet")
     _killed_at("evaluation.step:40", *attack)
     assert not (run / "attacks").exists()  # no partial report

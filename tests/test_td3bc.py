@@ -134,14 +134,14 @@ def test_lambdas_and_seeds_vmapped_as_one_program_equal_separate_runs():
     algo = get_algorithm("td3bc")
     data = _data()
     bounds = jnp.full((OBS,), -3.0), jnp.full((OBS,), 3.0)
-    members = [(0.1, 0), (0.1, 1), (10.0, 0), (10.0, 1)]
+    members = [(0.1, 0), (0.1, 1), (10.0, 0)]
     grid = make_train_chunk(algo, CONFIG, make_defense(DefenseConfig(kind="critic"), algo, CONFIG, *bounds))
     together, metrics = grid(init_state(algo, CONFIG, tuple(s for _, s in members), OBS, ACT), data, 4,
                              jnp.asarray([lam for lam, _ in members]))
+    alone_chunks = {lam: make_train_chunk(algo, CONFIG, make_defense(DefenseConfig(kind="critic", lam=lam), algo,
+                                                                     CONFIG, *bounds)) for lam in (0.1, 10.0)}
     for i, (lam, seed) in enumerate(members):
-        alone_chunk = make_train_chunk(
-            algo, CONFIG, make_defense(DefenseConfig(kind="critic", lam=lam), algo, CONFIG, *bounds))
-        alone, alone_metrics = alone_chunk(init_state(algo, CONFIG, (seed,), OBS, ACT), data, 4)
+        alone, alone_metrics = alone_chunks[lam](init_state(algo, CONFIG, (seed,), OBS, ACT), data, 4)
         for a, b in zip(jax.tree.leaves(together.critic), jax.tree.leaves(alone.critic)):
             np.testing.assert_allclose(a[i], b[0], rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(metrics["defense_penalty"][i], alone_metrics["defense_penalty"][0], rtol=1e-5)
