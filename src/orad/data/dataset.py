@@ -132,14 +132,19 @@ def check_claimed_arrays(source: str, claims: dict[str, tuple[tuple[int, ...], n
                            f"{memory_bytes() / 2**30:.0f} GiB of memory; refusing to read it (damaged header?)")
 
 
+def _where(source: str) -> str:
+    """The prefix naming a file in an error message ("" inside helpers whose callers add it)."""
+    return f"{source}: " if source else ""
+
+
 def _as_float32(name: str, array: np.ndarray, source: str) -> np.ndarray:
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise DatasetError(f"{source + ': ' if source else ''}'{name}' has dtype {array.dtype}; expected a floating-point array")
+        raise DatasetError(f"{_where(source)}'{name}' has dtype {array.dtype}; expected a floating-point array")
     array = np.asarray(array, dtype=np.float32)
     bad = ~np.isfinite(array)
     if bad.any():
         row = int(np.argwhere(bad)[0][0])
-        raise DatasetError(f"{source + ': ' if source else ''}'{name}' holds {int(bad.sum())} NaN or infinite values (first at row {row})")
+        raise DatasetError(f"{_where(source)}'{name}' holds {int(bad.sum())} NaN or infinite values (first at row {row})")
     return array
 
 
@@ -147,9 +152,9 @@ def _as_flags(name: str, array: np.ndarray, source: str) -> np.ndarray:
     if array.dtype == np.bool_:
         return array
     if not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise DatasetError(f"{source + ': ' if source else ''}'{name}' has dtype {array.dtype}; expected booleans (or 0/1)")
+        raise DatasetError(f"{_where(source)}'{name}' has dtype {array.dtype}; expected booleans (or 0/1)")
     if not np.isin(array, (0, 1)).all():
-        raise DatasetError(f"{source + ': ' if source else ''}'{name}' must hold only 0/1 (or True/False) values")
+        raise DatasetError(f"{_where(source)}'{name}' must hold only 0/1 (or True/False) values")
     return array.astype(bool)
 
 
