@@ -121,3 +121,15 @@ def test_a_file_that_is_not_a_store_is_refused(tmp_path):
     bad.write_bytes(b"this is not sqlite" * 100)
     with pytest.raises(ConfigError, match="not a usable results store"):
         Store(bad)
+
+
+def test_a_group_claim_takes_mates_that_differ_only_in_seed_and_lambda(tmp_path):
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs))
+    first = store.claim_group(width=4)
+    assert len(first) == 4 and {j.defense for j in first} == {"none"} and len({j.seed for j in first}) == 4
+    rest = store.claim_group(width=25)  # the fifth undefended seed: not grouped with the actor-defense runs
+    assert [j.defense for j in rest] == ["none"]
+    actor = store.claim_group(width=25)
+    assert len(actor) == 15 and {(j.lam, j.seed) for j in actor} == {(l, s) for l in (0.1, 1, 10) for s in range(5)}
+    assert store.claim_group(width=25) == [] and store.counts()["running"] == 20

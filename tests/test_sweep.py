@@ -135,6 +135,30 @@ def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_fo
     assert len(ray_results) == 8 and ray_results == local_results  # the same runs and numbers, bit for bit
 
 
+def test_a_vmapped_sweep_trains_seed_and_lambda_mates_as_one_program_with_the_separate_runs_numbers(
+        local_store, tmp_path):
+    import jax
+    import numpy as np
+
+    import orad
+
+    spec, local = local_store
+    store = tmp_path / "vmapped" / "results.sqlite"
+    done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "1", "--vmap", "4", "--json", timeout=600)
+    assert done.returncode == 0 and json.loads(done.stdout)["done"] == 4, done.stderr
+    with sqlite3.connect(store) as db:
+        runs = dict(db.execute("SELECT label, run_dir FROM runs").fetchall())
+        assert db.execute("SELECT COUNT(*) FROM evals").fetchone()[0] == 4 * 2
+    with sqlite3.connect(local) as db:
+        separate = dict(db.execute("SELECT label, run_dir FROM runs").fetchall())
+    assert runs.keys() == separate.keys()
+    for label, run_dir in runs.items():
+        a, b = orad.load_policy(run_dir), orad.load_policy(separate[label])
+        for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5, err_msg=label)
+    assert not any((store.parent / "runs" / "vmapped").iterdir())  # group checkpoints removed once split
+
+
 def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[train]\nalgos = ["td3bc"]\n[eval]\n')

@@ -74,3 +74,44 @@ def test_a_different_run_in_the_same_directory_is_refused(trained_run, small_dat
                               checkpoint_every=1000)
     with pytest.raises(RunDirError, match="holds a different run .*steps: 2000 there, 4000 now"):
         orad.train(config, trained_run, progress=False, log=lambda _: None)
+
+
+def test_runs_differing_in_seed_and_lambda_train_as_one_vmapped_program_with_their_separate_numbers(
+        small_dataset_path, tmp_path):
+    """The GPU path: three defended runs (lambda 1 and 5 on seed 0, lambda 1 on seed 1) as one program; each
+    member's directory is what `train` alone makes of it, with the numbers of the separate run."""
+    from orad.algos.td3bc import TD3BCConfig
+    from orad.defenses import DefenseConfig
+    from orad.errors import ConfigError
+    from orad.training import train_vmapped
+
+    def config(seed, lam, steps=40):  # few steps: float rounding of the wider program has not grown yet
+        return orad.TrainConfig(dataset=str(small_dataset_path), steps=steps, seeds=(seed,), log_every=20,
+                                checkpoint_every=20, algo_config=TD3BCConfig(hidden=(64, 64)),
+                                defense=DefenseConfig(kind="actor", lam=lam))
+
+    members = [config(0, 1.0), config(0, 5.0), config(1, 1.0)]
+    outs = [tmp_path / f"member{i}" for i in range(3)]
+    messages = []
+    results = train_vmapped(members, outs, tmp_path / "groups", log=messages.append)
+    assert "as one vmapped program" in messages[0] and not any((tmp_path / "groups").iterdir())
+    assert [r.seeds for r in results] == [(0,), (0,), (1,)] and all(r.steps == 40 for r in results)
+
+    alone = orad.train(members[1], tmp_path / "alone", progress=False, log=lambda _: None)
+    vmapped, separate = orad.load_policy(outs[1]), orad.load_policy(alone.run_dir)
+    assert json.loads((outs[1] / "run.json").read_text()) == json.loads((alone.run_dir / "run.json").read_text())
+    for x, y in zip(jax.tree.leaves(vmapped.actor_params), jax.tree.leaves(separate.actor_params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    rows = RunDir.at(outs[1]).read_metrics()
+    assert [(r["step"], r["seed"]) for r in rows] == [(20, 0), (40, 0)]
+    for row, ref in zip(rows, RunDir.at(alone.run_dir).read_metrics()):
+        assert row["defense_penalty"] == pytest.approx(ref["defense_penalty"], rel=1e-4)
+    # lambda matters: the two seed-0 members share their initialization but not their result
+    a, b = (jax.tree.leaves(orad.load_policy(o).actor_params)[0] for o in outs[:2])
+    assert not np.allclose(np.asarray(a), np.asarray(b))
+
+    messages.clear()  # each member is a finished run: train (and train_vmapped) leave it as it is
+    assert orad.train(members[0], outs[0], progress=False, log=messages.append).steps == 40
+    assert "already finished" in messages[-1]
+    with pytest.raises(ConfigError, match="differ only in their"):
+        train_vmapped([config(0, 1.0), config(1, 1.0, steps=60)], [tmp_path / "x", tmp_path / "y"], tmp_path / "g")

@@ -13,6 +13,7 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "TrainConfig": "orad.training",
     "train": "orad.training",
+    "train_vmapped": "orad.training",
     "TD3BCConfig": "orad.algos.td3bc",
     "CQLConfig": "orad.algos.cql",
     "BCQConfig": "orad.algos.bcq",

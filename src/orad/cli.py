@@ -329,7 +329,8 @@ def cmd_sweep(args) -> int:
 
         raise ConfigError(f"--workers must be a positive integer (got {args.workers})")
     store = Path(args.store) if args.store else Path("runs") / "sweeps" / spec.name / "results.sqlite"
-    counts = run_sweep(spec, store, workers=args.workers, log=_log(args), backend=args.backend, address=args.address)
+    counts = run_sweep(spec, store, workers=args.workers, log=_log(args), backend=args.backend, address=args.address,
+                       vmap=args.vmap)
     if args.json:
         _print_json({"spec": spec.name, "store": str(store), **counts})
     else:
@@ -541,7 +542,8 @@ def build_parser() -> argparse.ArgumentParser:
         "runs, train and evaluate each with one pinned worker process per core, and record everything in a "
         "SQLite results store. Killing the sweep loses at most the runs in flight; the same command again "
         "resumes and skips finished runs.",
-        epilog="examples:\n  orad sweep smoke\n  orad sweep my_grid.toml --store runs/grid/results.sqlite --workers 2",
+        epilog="examples:\n  orad sweep smoke\n  orad sweep my_grid.toml --store runs/grid/results.sqlite --workers 2\n"
+        "  orad sweep paper --workers 1 --vmap 25      # on one GPU: seeds x lambdas as 25-wide programs",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sweep.add_argument("spec", help="a spec file (.toml) or a preset name (paper, quick, smoke)")
@@ -552,6 +554,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="local: pinned worker processes; ray: one-CPU Ray tasks (default: local)")
     sweep.add_argument("--address", default=None, help="Ray cluster address (default: a private local instance "
                        "bound to 127.0.0.1); the store must be on a filesystem all nodes see")
+    sweep.add_argument("--vmap", type=int, default=1, metavar="N",
+                       help="train up to N runs that differ only in seed and lambda as one vmapped program, then "
+                       "evaluate each (the GPU path: a wide program fills the device; on a CPU it is not faster). "
+                       "Numbers equal separate runs' up to float rounding (default: 1, every run alone)")
     sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sweep.set_defaults(func=cmd_sweep)

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,22 +183,94 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     algo, algo_config = validate(config)
     jaxsetup.configure()
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
-    obs_mean, obs_std = dataset.observation_stats()
     run = RunDir.at(out)
     defense_config = config.resolved_defense
-    identity = {
-        # the learning-curve evaluations do not change the trained numbers: not part of the run's identity
-        "train": {**_without(_jsonable(config), "eval_every", "eval_episodes"), "algo_config": _jsonable(algo_config), "defense": _jsonable(defense_config)},
-        "env": env_spec.name,
-        "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
-    }
-    resuming = run.claim(identity)
+    resuming = run.claim(_identity(config, algo_config, env_spec, dataset))
     if run.finished:
         result = run.read_json(run.result_file)
         log(f"{run.path}: already finished ({result['steps']} steps); nothing to do")
         return _result_from_json(run, result, None)
 
     state = init_state(algo, algo_config, config.seeds, dataset.obs_dim, dataset.act_dim)
+    started = (f"training {algo.name} on {dataset.source} ({env_spec.gym_id}, {dataset.size} transitions), "
+               f"seeds {list(config.seeds)}, {config.steps} steps -> {run.path}")
+    fit = _fit(run, resuming, state, config, config.seeds, algo, algo_config, defense_config, None, env_spec, dataset,
+               progress, log, started)
+    save_policy(run, algo, algo_config, fit.state, config.seeds, env_spec.name, dataset, defense_config)
+    result = _write_result(run, fit.step, config.seeds, fit.elapsed, fit.last_metrics)
+    log(f"finished: {fit.step} steps x {len(config.seeds)} seed(s) in {fit.elapsed:.1f} s "
+        f"({result['updates_per_s']:.0f} updates/s); policy in {run.policy_file}")
+    return _result_from_json(run, result, fit.resumed_from)
+
+
+def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root: str | Path,
+                  progress: bool = False, log=print) -> list[TrainResult]:
+    """Runs that differ only in their seed and defense weight, trained as ONE vmapped program: the GPU path,
+    where a grid's seeds x lambdas fill the device as a few wide programs instead of many narrow ones.
+
+    Each `configs[i]` has one seed; `outs[i]` ends exactly as `train(configs[i], outs[i])` would leave it (same
+    identity, policy, metrics and result files), so evaluating it, resuming it or calling `train` on it again
+    is unchanged. Its numbers are those of the separate run up to the float rounding of a wider program.
+    While training, the group's checkpoints and metrics live in `group_root/<hash of the members>/` (running
+    the same call again resumes there); it is removed once every member's directory is written.
+    """
+    if not configs or len(configs) != len(outs):
+        raise ConfigError("train_vmapped needs one output directory per config, and at least one config")
+    checked = [validate(c) for c in configs]
+    algo, algo_config = checked[0]
+    shared = {_without_member(c, a) for c, (_, a) in zip(configs, checked)}
+    if len(shared) > 1 or any(len(c.seeds) != 1 for c in configs):
+        raise ConfigError("train_vmapped: the configs must differ only in their (single) seed and defense lambda")
+    base = configs[0]
+    jaxsetup.configure()
+    dataset, env_spec = load_dataset(base.dataset, base.env or None, log=log)
+    runs = [RunDir.at(o) for o in outs]
+    identities = [_identity(c, algo_config, env_spec, dataset) for c in configs]
+    for run, identity in zip(runs, identities):
+        run.claim(identity)
+    todo = [i for i, run in enumerate(runs) if not run.finished]
+    if todo:
+        digest = hashlib.sha256(json.dumps([identities[i] for i in todo], sort_keys=True).encode()).hexdigest()
+        group = RunDir.at(Path(group_root) / digest[:16])
+        resuming = group.claim({"members": [identities[i] for i in todo]})
+        seeds = tuple(configs[i].seeds[0] for i in todo)
+        lams = jnp.asarray([configs[i].resolved_defense.lam for i in todo], jnp.float32)
+        state = init_state(algo, algo_config, seeds, dataset.obs_dim, dataset.act_dim)
+        started = (f"training {len(todo)} {algo.name} runs on {dataset.source} as one vmapped program "
+                   f"(seeds {list(seeds)}, lambdas {[float(x) for x in lams]}), {base.steps} steps -> {group.path}")
+        fit = _fit(group, resuming, state, base, seeds, algo, algo_config, base.resolved_defense, lams, env_spec,
+                   dataset, progress, log, started)
+        rows = group.read_metrics()
+        for member, i in enumerate(todo):  # result.json last: a member is finished only when all its files are
+            run, config = runs[i], configs[i]
+            run.truncate_metrics(0)
+            run.append_metrics([_without(r, "member", "lam") for r in rows if r["member"] == member])
+            save_policy(run, algo, algo_config, jax.tree.map(lambda x: x[member:member + 1], fit.state),
+                        config.seeds, env_spec.name, dataset, config.resolved_defense)
+            checkpoint.save(run.checkpoint_file, jax.tree.map(lambda x: x[member:member + 1], fit.state),
+                            {"step": fit.step, "elapsed_s": fit.elapsed})
+            _write_result(run, fit.step, config.seeds, fit.elapsed,
+                          [_without(r, "member", "lam") for r in fit.last_metrics if r["member"] == member])
+        shutil.rmtree(group.path, ignore_errors=True)
+        log(f"finished: {len(todo)} runs x {fit.step} steps in {fit.elapsed:.1f} s "
+            f"({fit.step * len(todo) / max(fit.elapsed, 1e-9):.0f} updates/s in total)")
+    return [_result_from_json(run, run.read_json(run.result_file), None) for run in runs]
+
+
+@dataclass
+class _Fit:
+    state: Any
+    step: int
+    elapsed: float
+    last_metrics: list[dict]
+    resumed_from: int | None
+
+
+def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: Algorithm, algo_config,
+         defense_config: DefenseConfig, lams, env_spec, dataset: Dataset, progress: bool, log, started: str) -> _Fit:
+    """The host loop shared by `train` and `train_vmapped`: compiled chunks of updates, one metrics line per
+    member and chunk, divergence checks, learning-curve points and checkpoints in `run`. `lams` (one defense
+    weight per member) is None when every member uses `defense_config.lam`."""
     step, elapsed, resumed_from = 0, 0.0, None
     if resuming and run.checkpoint_file.is_file():
         state, meta = checkpoint.load(run.checkpoint_file, state)
@@ -205,9 +279,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
         log(f"resuming {run.path} from step {step}/{config.steps} (checkpoint)")
     else:
         run.truncate_metrics(0)
-        log(f"training {algo.name} on {dataset.source} ({env_spec.gym_id}, {dataset.size} transitions), "
-            f"seeds {list(config.seeds)}, {config.steps} steps -> {run.path}")
+        log(started)
 
+    obs_mean, obs_std = dataset.observation_stats()
     data = to_transitions(dataset, obs_mean, obs_std)
     # The training attack keeps s~ inside the data's observation range, as the evaluation attacks do.
     lower = jnp.asarray((dataset.observations.min(axis=0) - obs_mean) / obs_std)
@@ -215,8 +289,12 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     defense = make_defense(defense_config, algo, algo_config, lower, upper)
     train_chunk = make_train_chunk(algo, algo_config, defense)
     per_update = algo.steps_per_update(algo_config)
-    last_metrics: list[dict] = []
+    member_seeds = tuple(seeds)
 
+    def member_tags(i: int) -> dict:  # which member a metrics line is, when members differ in more than seed
+        return {} if lams is None else {"member": i, "lam": float(lams[i])}
+
+    last_metrics: list[dict] = []
     checkpoint_step = step if resuming and run.checkpoint_file.is_file() else None
 
     def save_checkpoint(at_step: int, state_at_step) -> None:
@@ -228,21 +306,21 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     try:
         while step < config.steps:
             n = min(config.log_every, config.steps - step)
-            started = time.perf_counter()
-            new_state, metrics = train_chunk(state, data, n // per_update)
+            started_at = time.perf_counter()
+            new_state, metrics = train_chunk(state, data, n // per_update, lams)
             metrics = jax.tree.map(np.asarray, jax.block_until_ready(metrics))
-            seconds = time.perf_counter() - started
+            seconds = time.perf_counter() - started_at
             if faults.diverges_by(step + n):
                 metrics = {**metrics, "critic_loss": np.full_like(metrics["critic_loss"], np.nan)}
-            _check_finite(metrics, step + n, config.seeds, run, checkpoint_step)
+            _check_finite(metrics, step + n, member_seeds, run, checkpoint_step)
             state, step, elapsed = new_state, step + n, elapsed + seconds
             last_metrics = [
-                {"step": step, "seed": seed, **{k: float(v[i]) for k, v in metrics.items()},
+                {"step": step, "seed": seed, **member_tags(i), **{k: float(v[i]) for k, v in metrics.items()},
                  "steps_per_s": n / seconds, "wall_clock_s": elapsed}
-                for i, seed in enumerate(config.seeds)
+                for i, seed in enumerate(member_seeds)
             ]
             if config.eval_every and (step % config.eval_every == 0 or step == config.steps):
-                curve = curve_point(algo, algo_config, state, config, env_spec, dataset)
+                curve = curve_point(algo, algo_config, state, member_seeds, config.eval_episodes, env_spec, dataset)
                 for row, (ret, score) in zip(last_metrics, curve):
                     row.update(eval_return=ret, eval_normalized=score)
             run.append_metrics(last_metrics)
@@ -250,39 +328,56 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
                 save_checkpoint(step, state)
             bar.update(n)
             bar.set_postfix(critic=f"{last_metrics[0]['critic_loss']:.3g}", q=f"{last_metrics[0]['q_mean']:.3g}",
-                            upd_s=f"{n * len(config.seeds) / seconds:.0f}")
+                            upd_s=f"{n * len(member_seeds) / seconds:.0f}")
     except KeyboardInterrupt:
         save_checkpoint(step, state)  # the last completed chunk: a Ctrl-C loses nothing
         bar.close()
         raise
     bar.close()
+    return _Fit(state, step, elapsed, last_metrics, resumed_from)
 
-    save_policy(run, algo, algo_config, state, config.seeds, env_spec.name, dataset, defense_config)
+
+def _write_result(run: RunDir, step: int, seeds, elapsed: float, last_metrics: list[dict]) -> dict:
     result = {
         "steps": step,
-        "seeds": list(config.seeds),
+        "seeds": list(seeds),
         "wall_clock_s": elapsed,
-        "updates_per_s": step * len(config.seeds) / elapsed if elapsed else 0.0,
+        "updates_per_s": step * len(seeds) / elapsed if elapsed else 0.0,
         "final_metrics": last_metrics,
         "orad_version": __version__,
     }
     fileio.write_json(run.result_file, result)
-    log(f"finished: {step} steps x {len(config.seeds)} seed(s) in {elapsed:.1f} s "
-        f"({result['updates_per_s']:.0f} updates/s); policy in {run.policy_file}")
-    return _result_from_json(run, result, resumed_from)
+    return result
 
 
-def curve_point(algo: Algorithm, algo_config, state, config: TrainConfig, env_spec, dataset: Dataset):
+def _identity(config: TrainConfig, algo_config, env_spec, dataset: Dataset) -> dict:
+    """What makes two runs the same run (a directory holding another identity is refused, not overwritten)."""
+    return {
+        # the learning-curve evaluations do not change the trained numbers: not part of the run's identity
+        "train": {**_without(_jsonable(config), "eval_every", "eval_episodes"), "algo_config": _jsonable(algo_config),
+                  "defense": _jsonable(config.resolved_defense)},
+        "env": env_spec.name,
+        "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
+    }
+
+
+def _without_member(config: TrainConfig, algo_config) -> tuple:
+    """A config's settings other than its seed and lambda (runs that share them can train as one program)."""
+    defense = dataclasses.replace(config.resolved_defense, lam=0.0)
+    return (dataclasses.replace(config, seeds=(), defense=defense, algo_config=None), algo_config)
+
+
+def curve_point(algo: Algorithm, algo_config, state, seeds, episodes: int, env_spec, dataset: Dataset):
     """(mean return, mean normalized score) per seed of the networks as they are now: a clean evaluation of
     `eval_episodes` episodes from the fixed evaluation seeds, so the points of a learning curve compare."""
     from orad.evaluation import evaluate
     from orad.policy import Policy
 
     obs_mean, obs_std = dataset.observation_stats()
-    policy = Policy(algo, algo_config, env_spec, tuple(config.seeds), algo.actor_params(state),
+    policy = Policy(algo, algo_config, env_spec, tuple(seeds), algo.actor_params(state),
                     algo.critic_params(state), obs_mean, obs_std, dataset.observations.min(axis=0),
                     dataset.observations.max(axis=0))
-    result = evaluate(policy, episodes=config.eval_episodes)
+    result = evaluate(policy, episodes=episodes)
     return [(float(r.mean()), float(n.mean())) for r, n in zip(result.returns, result.normalized)]
 
 

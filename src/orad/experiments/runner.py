@@ -32,26 +32,42 @@ def runs_dir(store_path: Path) -> Path:
     return Path(store_path).parent / "runs"
 
 
-def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: Path) -> None:
-    """Train `job` (or resume it) and store each evaluation of the spec; raises on failure."""
-    from orad.attacks import AttackConfig
+def train_config(job: TrainJob, spec: ExperimentSpec):
+    """The TrainConfig of a sweep job: one seed, a checkpoint every 10 compiled calls, the spec's curve."""
     from orad.defenses import DefenseConfig
-    from orad.evaluation import evaluate
-    from orad.policy import load_policy
-    from orad.training import TrainConfig, train
+    from orad.training import TrainConfig
 
-    out = runs_dir(store_path) / job.key
     settings = spec.evaluation
     # One compiled call per 1000 steps when that divides the run (else one call), a checkpoint every 10
     # calls; the learning curve's evaluations (multiples of 1000 steps) fall on call boundaries.
     log_every = 1_000 if job.steps % 1_000 == 0 else job.steps
     curve_every = 0 if not settings.curve_every else settings.curve_every if log_every == 1_000 else job.steps
-    config = TrainConfig(dataset=job.dataset, algo=job.algo, steps=job.steps, seeds=(job.seed,),
-                         checkpoint_every=min(10 * log_every, job.steps), log_every=log_every,
-                         eval_every=curve_every,
-                         eval_episodes=settings.curve_episodes,
-                         defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam))
-    result = train(config, out, progress=False, log=lambda _: None)
+    return TrainConfig(dataset=job.dataset, algo=job.algo, steps=job.steps, seeds=(job.seed,),
+                       checkpoint_every=min(10 * log_every, job.steps), log_every=log_every,
+                       eval_every=curve_every, eval_episodes=settings.curve_episodes,
+                       defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam))
+
+
+def train_group(jobs: list[TrainJob], spec: ExperimentSpec, store_path: Path) -> None:
+    """Jobs that differ only in seed and lambda, trained as one vmapped program into their own run directories
+    (`execute_job` then finds them trained and only evaluates them)."""
+    from orad.training import train_vmapped
+
+    runs = runs_dir(store_path)
+    train_vmapped([train_config(j, spec) for j in jobs], [runs / j.key for j in jobs], runs / "vmapped",
+                  progress=False, log=lambda _: None)
+
+
+def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: Path) -> None:
+    """Train `job` (or resume it) and store each evaluation of the spec; raises on failure."""
+    from orad.attacks import AttackConfig
+    from orad.evaluation import evaluate
+    from orad.policy import load_policy
+    from orad.training import train
+
+    out = runs_dir(store_path) / job.key
+    settings = spec.evaluation
+    result = train(train_config(job, spec), out, progress=False, log=lambda _: None)
     policy = load_policy(out)
     robust = None
     for attack, eps in spec.evaluations:
@@ -74,7 +90,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve)
 
 
-def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None) -> None:
+def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1) -> None:
     """One worker process: pinned to `cpu`, single-threaded XLA, claims jobs until none is left."""
     _die_with_parent()
     if cpu is not None:
@@ -83,22 +99,37 @@ def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None) -> None:
             os.sched_setaffinity(0, {cpu})
         except (AttributeError, OSError):
             pass  # not Linux, or the CPU is not ours: run unpinned
-    _worker_loop(spec, store_path)
+    _worker_loop(spec, store_path, vmap)
 
 
-def _worker_loop(spec: ExperimentSpec, store_path: str) -> None:
-    """Claim jobs from the store and run them until none is left (the loop of every backend's workers)."""
+def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1) -> None:
+    """Claim jobs from the store and run them until none is left (the loop of every backend's workers). With
+    `vmap` > 1 a worker claims up to that many jobs that differ only in seed and lambda, trains them as one
+    vmapped program, then evaluates each."""
     store = Store(store_path)
-    while (job := store.claim()) is not None:
-        beating = _heartbeat(store_path, job.key)
+    while jobs := store.claim_group(width=vmap):
+        beating = [_heartbeat(store_path, job.key) for job in jobs]
         try:
-            execute_job(job, spec, store, Path(store_path))
-        except OradError as err:
-            store.fail(job.key, str(err))
-        except Exception:  # a bug or a crash in one job must not stop the sweep; the store keeps the trace
-            store.fail(job.key, traceback.format_exc(limit=5))
+            if len(jobs) > 1:
+                train_group(jobs, spec, Path(store_path))
+            for job in jobs:
+                _execute_recording_failure(job, spec, store, store_path)
+        except Exception as err:  # the group's training failed: every member fails with its reason
+            reason = str(err) if isinstance(err, OradError) else traceback.format_exc(limit=5)
+            for job in jobs:
+                store.fail(job.key, reason)
         finally:
-            beating.set()
+            for stop in beating:
+                stop.set()
+
+
+def _execute_recording_failure(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: str) -> None:
+    try:
+        execute_job(job, spec, store, Path(store_path))
+    except OradError as err:
+        store.fail(job.key, str(err))
+    except Exception:  # a bug or a crash in one job must not stop the sweep; the store keeps the trace
+        store.fail(job.key, traceback.format_exc(limit=5))
 
 
 def _heartbeat(store_path: str, key: str, every_s: float = 60.0) -> threading.Event:
@@ -137,7 +168,7 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
             f"{counts['pending']} pending, {(time.time() - started) / 60:.1f} min elapsed{eta}")
 
 
-def _ray_worker(spec: ExperimentSpec, store_path: str, index: int) -> None:
+def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1) -> None:
     """A Ray task: pinned like a local worker (to core `index` of its node), so that XLA partitions its work
     the same way and both backends compute the same numbers."""
     os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA
@@ -146,7 +177,7 @@ def _ray_worker(spec: ExperimentSpec, store_path: str, index: int) -> None:
         os.sched_setaffinity(0, {cpus[index % len(cpus)]})
     except (AttributeError, OSError):
         pass
-    _worker_loop(spec, store_path)
+    _worker_loop(spec, store_path, vmap)
 
 
 def _start_ray(workers: int, address: str | None, log):
@@ -169,12 +200,16 @@ def _start_ray(workers: int, address: str | None, log):
 
 
 def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
-              log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None) -> dict[str, int]:
-    """Run (or resume) `spec` into the store at `store_path` with `workers` local processes or Ray tasks."""
-    if backend not in ("local", "ray"):
-        from orad.errors import ConfigError
+              log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None,
+              vmap: int = 1) -> dict[str, int]:
+    """Run (or resume) `spec` into the store at `store_path` with `workers` local processes or Ray tasks; with
+    `vmap` > 1 each worker trains up to that many runs that differ only in seed and lambda as one program."""
+    from orad.errors import ConfigError
 
+    if backend not in ("local", "ray"):
         raise ConfigError(f"unknown backend {backend!r}; valid: local, ray")
+    if not isinstance(vmap, int) or isinstance(vmap, bool) or vmap < 1:
+        raise ConfigError(f"--vmap must be a positive integer (got {vmap!r})")
     from orad.data.registry import BUILDERS, ensure_built
 
     store_path = Path(store_path)
@@ -195,7 +230,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     if backend == "ray":
         ray, remote = _start_ray(workers, address, log)
         try:
-            pending = [remote.remote(spec, str(store_path), i) for i in range(workers)]
+            pending = [remote.remote(spec, str(store_path), i, vmap) for i in range(workers)]
 
             def running() -> bool:
                 nonlocal pending
@@ -206,7 +241,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         finally:
             ray.shutdown()
     context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
-    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)]), daemon=True)
+    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)], vmap), daemon=True)
                  for i in range(workers)]
     for process in processes:
         process.start()

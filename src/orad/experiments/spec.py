@@ -59,6 +59,11 @@ class TrainJob:
         return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
 
     @property
+    def group(self) -> tuple:
+        """What jobs share when they can train as one vmapped program: everything but seed and lambda."""
+        return (self.algo, self.dataset, self.defense, self.training_attack, self.steps)
+
+    @property
     def label(self) -> str:
         defense = "" if self.defense == "none" else f"+{self.defense}({self.training_attack},{self.lam:g})"
         return f"{self.algo}{defense}/{self.dataset}/seed{self.seed}"

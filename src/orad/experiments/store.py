@@ -117,20 +117,32 @@ class Store:
 
     def claim(self, worker: str | None = None, keys: list[str] | None = None) -> TrainJob | None:
         """Mark one pending job (or one whose worker died) as running for `worker`; None when none is left."""
+        jobs = self.claim_group(worker, keys, width=1)
+        return jobs[0] if jobs else None
+
+    def claim_group(self, worker: str | None = None, keys: list[str] | None = None, width: int = 1) -> list[TrainJob]:
+        """Like `claim`, for up to `width` jobs that differ only in seed and lambda (they can train as one
+        vmapped program): the first claimable job and its first claimable mates, in one transaction."""
         worker = worker or this_worker()
         with self._transaction() as db:
             rows = db.execute("SELECT key, config, status, worker, MAX(COALESCE(started, 0), COALESCE(heartbeat, 0)) "
                               "AS seen FROM runs WHERE status IN ('pending', 'running') ORDER BY rowid").fetchall()
+            claimed: list[TrainJob] = []
             for row in rows:
                 if keys is not None and row["key"] not in keys:
                     continue
                 if row["status"] == "running" and _alive(row["worker"], row["seen"]):
                     continue
+                job = TrainJob(**json.loads(row["config"]))
+                if claimed and job.group != claimed[0].group:
+                    continue
                 now = time.time()
                 db.execute("UPDATE runs SET status='running', worker=?, started=?, heartbeat=?, attempts=attempts+1 "
                            "WHERE key=?", (worker, now, now, row["key"]))
-                return TrainJob(**json.loads(row["config"]))
-        return None
+                claimed.append(job)
+                if len(claimed) == width:
+                    break
+            return claimed
 
     def beat(self, key: str, worker: str | None = None) -> None:
         """Report that `worker` is still running `key` (see STALE_S)."""
