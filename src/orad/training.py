@@ -245,10 +245,10 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
             run, config = runs[i], configs[i]
             run.truncate_metrics(0)
             run.append_metrics([_without(r, "member", "lam") for r in rows if r["member"] == member])
-            save_policy(run, algo, algo_config, jax.tree.map(lambda x: x[member:member + 1], fit.state),
-                        config.seeds, env_spec.name, dataset, config.resolved_defense)
-            checkpoint.save(run.checkpoint_file, jax.tree.map(lambda x: x[member:member + 1], fit.state),
-                            {"step": fit.step, "elapsed_s": fit.elapsed})
+            member_state = jax.tree.map(lambda x: x[member:member + 1], fit.state)
+            save_policy(run, algo, algo_config, member_state, config.seeds, env_spec.name, dataset,
+                        config.resolved_defense)
+            checkpoint.save(run.checkpoint_file, member_state, {"step": fit.step, "elapsed_s": fit.elapsed})
             _write_result(run, fit.step, config.seeds, fit.elapsed,
                           [_without(r, "member", "lam") for r in fit.last_metrics if r["member"] == member])
         shutil.rmtree(group.path, ignore_errors=True)
