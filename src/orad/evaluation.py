@@ -61,39 +61,44 @@ class EvalResult:
         }
 
 
-def action_key(t: int) -> jax.Array:
+def action_key(t) -> jax.Array:
     """The key of step t's action sampling (BCQ); the same with and without attack, so clean and attacked
-    runs of a stochastic selector differ only by the attack."""
+    runs of a stochastic selector differ only by the attack. Traceable: the steps below fold t in on device."""
     return jax.random.fold_in(jax.random.key(DEFAULT_ENV_SEED), t)
 
 
 def attacked_actor(policy: Policy, attack: str, config: AttackConfig, attack_seed: int = 0,
                    robust_critic=None):
-    """A function (raw obs (S, E, o), t) -> (actions, max perturbation) applying `attack` before the actor.
+    """A function (raw obs (S, E, o), t) -> (actions, max perturbation) applying `attack` before the actor
+    ("clean": none). One jitted call per time step: the step's keys are folded in on device, as host-side
+    `fold_in` calls cost about as much as a small batched actor step.
 
     `robust_critic` is (Q_R function, Q_R params with a leading seed axis) for the robust_critic attack.
     """
-    lower, upper = policy.obs_bounds_normalized if config.clip_to_data_range else (None, None)
-    robust_q, robust_params = robust_critic if robust_critic is not None else (None, None)
-    model = AttackModel(actor=policy.attack_actor, q=policy.q_value, robust_q=robust_q)
-    attack_fn = make_attack(attack, model, config, jnp.asarray(lower) if lower is not None else None,
-                            jnp.asarray(upper) if upper is not None else None)
     params = {"actor": policy.actor_params, "critic": policy.critic_params}
-    if robust_params is not None:
-        params["robust_critic"] = robust_params
+    if attack == "clean":
+        attack_fn = lambda params, obs, key: obs  # noqa: E731
+    else:
+        lower, upper = policy.obs_bounds_normalized if config.clip_to_data_range else (None, None)
+        robust_q, robust_params = robust_critic if robust_critic is not None else (None, None)
+        model = AttackModel(actor=policy.attack_actor, q=policy.q_value, robust_q=robust_q)
+        attack_fn = make_attack(attack, model, config, jnp.asarray(lower) if lower is not None else None,
+                                jnp.asarray(upper) if upper is not None else None)
+        if robust_params is not None:
+            params["robust_critic"] = robust_params
 
     @jax.jit
-    def step(params, raw_obs, key, act_key):
+    def step(params, raw_obs, t):
         obs = (raw_obs - policy.obs_mean) / policy.obs_std
-        perturbed = jax.vmap(attack_fn)(params, obs, jax.random.split(key, obs.shape[0]))
-        actions = jax.vmap(policy.act_normalized)(params["actor"], perturbed, jax.random.split(act_key, obs.shape[0]))
+        attack_key = jax.random.fold_in(jax.random.key(attack_seed), t)
+        perturbed = jax.vmap(attack_fn)(params, obs, jax.random.split(attack_key, obs.shape[0]))
+        actions = jax.vmap(policy.act_normalized)(params["actor"], perturbed,
+                                                  jax.random.split(action_key(t), obs.shape[0]))
         return actions, jnp.abs(perturbed - obs).max()
 
-    base_key = jax.random.key(attack_seed)
-
     def act(raw_obs: np.ndarray, t: int):
-        actions, deviation = step(params, jnp.asarray(raw_obs), jax.random.fold_in(base_key, t), action_key(t))
-        return np.asarray(actions), float(deviation)
+        actions, deviation = jax.device_get(step(params, jnp.asarray(raw_obs), t))
+        return actions, float(deviation)
 
     return act
 
@@ -110,10 +115,7 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     spec = policy.env
     reference_returns(spec, reference)  # fail early on an unknown reference or a missing zoo entry
     attack_config = (attack_config or AttackConfig()).validate()
-    if attack == "clean":
-        act = lambda raw_obs, t: (policy.act_all_seeds(raw_obs, action_key(t)), 0.0)  # noqa: E731
-    else:
-        act = attacked_actor(policy, attack, attack_config, attack_seed, robust_critic)
+    act = attacked_actor(policy, attack, attack_config, attack_seed, robust_critic)
     max_perturbation = 0.0
     n_seeds = len(policy.seeds)
     horizon = max_steps or spec.max_episode_steps

@@ -150,14 +150,26 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
     state = jax.vmap(init)(keys)
     per_chunk = max(1, config.fit_steps // chunks)
 
+    # The policy is fixed during the fit, so pi(s') is computed once per transition, not once per sampled batch
+    # (for BCQ, 10 VAE decodes per state: most of the fit's time). Deterministic actors give the same numbers
+    # either way; BCQ's sampled selector is drawn once per transition, from a fixed key.
     @jax.jit
-    def chunk(state, actor_params, buffer, step_keys):
-        def one_seed(st, ap, buf, ks):
+    def policy_actions(actor_params, next_obs, key):  # one seed: (N, o) -> (N, a), in blocks to bound memory
+        one = lambda ok: policy.act_normalized(actor_params, ok[0][None], ok[1])[0]  # noqa: E731
+        return jax.lax.map(one, (next_obs, jax.random.split(key, next_obs.shape[0])), batch_size=1024)
+
+    next_actions = jnp.stack([policy_actions(jax.tree.map(lambda x: x[s], policy.actor_params), buffers.next_obs[s],
+                                             jax.random.fold_in(jax.random.key(seed + 2), s))
+                              for s in range(n_seeds)])
+
+    @jax.jit
+    def chunk(state, buffer, next_actions, step_keys):
+        def one_seed(st, buf, next_act, ks):
             def body(carry, key):
                 params, target, opt = carry
-                sample_key, act_key = jax.random.split(key)
-                batch = replay.sample(buf, sample_key, config.batch_size)
-                next_q = q(target, batch.next_obs, policy.act_normalized(ap, batch.next_obs, act_key))
+                sample_key, _ = jax.random.split(key)  # the split keeps the batches of earlier versions
+                batch, next_action = replay.sample((buf, next_act), sample_key, config.batch_size, size=buf.size)
+                next_q = q(target, batch.next_obs, next_action)
                 y = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
 
                 def loss_fn(p):
@@ -174,13 +186,13 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
             st, (tds, relative) = jax.lax.scan(body, st, ks)
             return st, (tds.mean(), relative.mean())
 
-        return jax.vmap(one_seed)(state, actor_params, buffer, step_keys)
+        return jax.vmap(one_seed)(state, buffer, next_actions, step_keys)
 
     td_errors, relative_errors = [], []
     base = jax.random.key(seed + 1)
     for c in range(chunks):
         step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
-        state, (td, relative) = chunk(state, policy.actor_params, buffers, step_keys)
+        state, (td, relative) = chunk(state, buffers, next_actions, step_keys)
         td_errors.append(np.asarray(td))
         relative_errors.append(np.asarray(relative))
     # params (S, ...); squared TD error and relative TD error per chunk, (S, chunks) each
