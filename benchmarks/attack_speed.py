@@ -5,7 +5,7 @@
 10 episodes x up to 1000 steps (Hopper-v5, a TD3+BC policy trained 10k steps on hopper-standin, one seed),
 PGD 5 steps, eps 0.05. Target: every attack at most 2x the clean evaluation time. Attacks change how long
 episodes last, so the ratio is taken per batched environment step (all 10 episodes step together). The robust critic's examination (10k transitions) and fit (20k TD steps, the
-defaults) are timed separately: they happen once per policy and are cached.
+defaults) are timed separately, for this policy and for a BCQ one: they happen once per policy and are cached.
 """
 
 from __future__ import annotations
@@ -31,13 +31,22 @@ def main() -> None:
                log=lambda _: None)
     policy = orad.load_policy(run)
     config = RobustCriticConfig()
-    started = time.perf_counter()
-    buffers = collect(policy, config, seed=0)
-    collect_s = time.perf_counter() - started
-    started = time.perf_counter()
-    params, _, relative = fit(policy, buffers, config, seed=0)
-    fit_s = time.perf_counter() - started
+
+    def examine_and_fit(policy):
+        started = time.perf_counter()
+        buffers = collect(policy, config, seed=0)
+        collect_s = time.perf_counter() - started
+        started = time.perf_counter()
+        params, _, relative = fit(policy, buffers, config, seed=0)
+        return params, relative, collect_s, time.perf_counter() - started
+
+    params, relative, collect_s, fit_s = examine_and_fit(policy)
     robust = (robust_q(config), params)
+    # BCQ's selector (10 VAE candidates) is the dearest policy to query for the fit's next actions pi(s').
+    bcq_run = ROOT / "runs" / "bench" / "attack-policy-bcq-2k"
+    orad.train(orad.TrainConfig(dataset="hopper-standin", algo="bcq", steps=2000, seeds=(0,)), bcq_run,
+               progress=False, log=lambda _: None)
+    _, bcq_relative, bcq_collect_s, bcq_fit_s = examine_and_fit(orad.load_policy(bcq_run))
 
     times, lengths, steps = {}, {}, {}
     for attack in ("clean", "random", "random_uniform", "critic", "robust_critic", "actor"):
@@ -47,7 +56,8 @@ def main() -> None:
         times[attack] = time.perf_counter() - started
         lengths[attack] = float(result.lengths.mean())
         steps[attack] = int(result.lengths.max())  # batched steps: the loop runs until the longest episode ends
-    print(json.dumps({"times": times, "lengths": lengths, "collect_s": collect_s, "fit_s": fit_s}, indent=2))
+    print(json.dumps({"times": times, "lengths": lengths, "collect_s": collect_s, "fit_s": fit_s,
+                      "bcq_collect_s": bcq_collect_s, "bcq_fit_s": bcq_fit_s}, indent=2))
     lines = [
         f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}",
         "",
@@ -66,7 +76,9 @@ def main() -> None:
         "",
         f"Robust critic Q_R, once per policy (cached): examination {config.transitions} transitions "
         f"{collect_s:.1f} s, fit {config.fit_steps} TD steps with the action-smoothness PGD {fit_s:.1f} s "
-        f"(relative TD error {relative[0, 0]:.3g} -> {relative[0, -1]:.3g}).",
+        f"(relative TD error {relative[0, 0]:.3g} -> {relative[0, -1]:.3g}), compile included. The same for a BCQ "
+        f"policy (2k steps): examination {bcq_collect_s:.1f} s, fit {bcq_fit_s:.1f} s (relative TD error "
+        f"{bcq_relative[0, 0]:.3g} -> {bcq_relative[0, -1]:.3g}).",
     ]
     write_section(ROOT / "docs" / "BENCHMARKS.md", "attack-speed", "Attacked evaluation", "\n".join(lines))
 
