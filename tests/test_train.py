@@ -77,7 +77,7 @@ def test_a_different_run_in_the_same_directory_is_refused(trained_run, small_dat
 
 
 def test_runs_differing_in_seed_and_lambda_train_as_one_vmapped_program_with_their_separate_numbers(
-        small_dataset_path, tmp_path):
+        small_dataset_path, tmp_path, monkeypatch):
     """The GPU path: three defended runs (lambda 1 and 5 on seed 0, lambda 1 on seed 1) as one program; each
     member's directory is what `train` alone makes of it, with the numbers of the separate run."""
     from orad.algos.td3bc import TD3BCConfig
@@ -115,3 +115,10 @@ def test_runs_differing_in_seed_and_lambda_train_as_one_vmapped_program_with_the
     assert "already finished" in messages[-1]
     with pytest.raises(ConfigError, match="differ only in their"):
         train_vmapped([config(0, 1.0), config(1, 1.0, steps=60)], [tmp_path / "x", tmp_path / "y"], tmp_path / "g")
+
+    # A diverging group names the member by seed and lambda: seed 0 alone would not say which one.
+    from orad.training import DivergenceError
+
+    monkeypatch.setenv("ORAD_NAN_AT_STEP", "20")
+    with pytest.raises(DivergenceError, match=r"for member 0 \(seed 0, lambda 1\) by step 20"):
+        train_vmapped(members[:2], [tmp_path / "d0", tmp_path / "d1"], tmp_path / "dg", log=lambda _: None)

@@ -85,6 +85,16 @@ class Policy:
     __call__ = act
 
 
+def policy_from_state(algo: Algorithm, algo_config, env: EnvSpec, seeds, state, dataset) -> Policy:
+    """The policy of a training state (leading axis = seeds) on `dataset`, as `load_policy` reads it back once
+    saved: the actors and critics with the data's observation statistics and range, in float32."""
+    obs_mean, obs_std = dataset.observation_stats()
+    as32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
+    return Policy(algo, algo_config, env, tuple(seeds), algo.actor_params(state), algo.critic_params(state),
+                  as32(obs_mean), as32(obs_std), as32(dataset.observations.min(axis=0)),
+                  as32(dataset.observations.max(axis=0)))
+
+
 def load_policy(run_dir: str | os.PathLike) -> Policy:
     """The trained policy of a finished run directory."""
     jaxsetup.configure()

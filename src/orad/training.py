@@ -294,6 +294,10 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
     def member_tags(i: int) -> dict:  # which member a metrics line is, when members differ in more than seed
         return {} if lams is None else {"member": i, "lam": float(lams[i])}
 
+    # How an error names a member: its seed, and its lambda when members may share a seed.
+    member_names = [f"seed {seed}" if lams is None else f"member {i} (seed {seed}, lambda {float(lams[i]):g})"
+                    for i, seed in enumerate(member_seeds)]
+
     last_metrics: list[dict] = []
     checkpoint_step = step if resuming and run.checkpoint_file.is_file() else None
 
@@ -312,7 +316,7 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
             seconds = time.perf_counter() - started_at
             if faults.diverges_by(step + n):
                 metrics = {**metrics, "critic_loss": np.full_like(metrics["critic_loss"], np.nan)}
-            _check_finite(metrics, step + n, member_seeds, run, checkpoint_step)
+            _check_finite(metrics, step + n, member_names, run, checkpoint_step)
             state, step, elapsed = new_state, step + n, elapsed + seconds
             last_metrics = [
                 {"step": step, "seed": seed, **member_tags(i), **{k: float(v[i]) for k, v in metrics.items()},
@@ -371,13 +375,9 @@ def curve_point(algo: Algorithm, algo_config, state, seeds, episodes: int, env_s
     """(mean return, mean normalized score) per seed of the networks as they are now: a clean evaluation of
     `eval_episodes` episodes from the fixed evaluation seeds, so the points of a learning curve compare."""
     from orad.evaluation import evaluate
-    from orad.policy import Policy
+    from orad.policy import policy_from_state
 
-    obs_mean, obs_std = dataset.observation_stats()
-    policy = Policy(algo, algo_config, env_spec, tuple(seeds), algo.actor_params(state),
-                    algo.critic_params(state), obs_mean, obs_std, dataset.observations.min(axis=0),
-                    dataset.observations.max(axis=0))
-    result = evaluate(policy, episodes=episodes)
+    result = evaluate(policy_from_state(algo, algo_config, env_spec, seeds, state, dataset), episodes=episodes)
     return [(float(r.mean()), float(n.mean())) for r, n in zip(result.returns, result.normalized)]
 
 
@@ -401,15 +401,15 @@ def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: st
     checkpoint.save(run.policy_file, params, meta)
 
 
-def _check_finite(metrics: dict, step: int, seeds, run: RunDir, checkpoint_step: int | None) -> None:
+def _check_finite(metrics: dict, step: int, member_names, run: RunDir, checkpoint_step: int | None) -> None:
     for name, values in metrics.items():
         bad = ~np.isfinite(values) | (np.abs(values) > 1e8)
         if bad.any():
-            seed = seeds[int(np.flatnonzero(bad)[0])]
+            member = member_names[int(np.flatnonzero(bad)[0])]
             kept = f"the last good checkpoint (step {checkpoint_step}) is kept in {run.checkpoint_file}" \
                 if checkpoint_step is not None else "no checkpoint had been written yet"
             raise DivergenceError(
-                f"training diverged: {name} = {float(values[bad][0])} for seed {seed} by step {step}; stopped, "
+                f"training diverged: {name} = {float(values[bad][0])} for {member} by step {step}; stopped, "
                 f"{kept}. Lower the learning rates or lambda, or check the dataset's reward scale"
             )
 
