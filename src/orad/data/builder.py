@@ -63,7 +63,13 @@ def _replay_rows(env: str, transitions: int | None, seed: int, progress) -> dict
             act = rollout.sac_behaviour(policy.sac_config, policy.params, seed * 1_000 + k)
         parts.append(rollout.collect(act, spec, steps, seed * 1_000 + k, on_progress=progress))
         done += steps
-    return {key: np.concatenate([p[key] for p in parts]) for key in parts[0]}
+    return _concatenate(parts)
+
+
+def _concatenate(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Join row dicts key by key, dropping each key's parts once joined: the peak holds one copy of the data
+    plus one key's parts, not two copies of everything."""
+    return {key: np.concatenate([p.pop(key) for p in parts]) for key in list(parts[0])}
 
 
 def dataset_size(name: str) -> int:
@@ -89,7 +95,7 @@ def build(name: str, path: str | os.PathLike, transitions: int | None = None, se
         half = (transitions or 2 * FULL_SIZE) // 2
         medium = _policy_rows(env, "medium", half, seed, progress)
         expert = _policy_rows(env, "expert", (transitions or 2 * FULL_SIZE) - half, seed + 1, progress)
-        rows = {k: np.concatenate([medium[k], expert[k]]) for k in medium}
+        rows = _concatenate([medium, expert])
     else:
         rows = _replay_rows(env, transitions, seed, progress)
     dataset = Dataset(

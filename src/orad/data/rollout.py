@@ -74,7 +74,16 @@ def collect(
     envs = [make_env(spec) for _ in range(n_envs)]
     episode_index = np.zeros(n_envs, np.int64)
     obs = np.stack([env.reset(seed=_reset_seed(seed, j, 0))[0] for j, env in enumerate(envs)]).astype(np.float32)
-    streams = {k: [] for k in KEYS}
+    # Rows go straight into (slot, step) arrays allocated at the first step: a list of per-step arrays stacked
+    # at the end held the data twice (plus per-array overhead) at the peak of a 2M-transition build.
+    streams: dict[str, np.ndarray] = {}
+
+    def put(key: str, t: int, value) -> None:
+        value = np.asarray(value)
+        if key not in streams:
+            streams[key] = np.empty((n_envs, per_slot, *value.shape[1:]), value.dtype)
+        streams[key][:, t] = value
+
     for t in range(per_slot):
         actions, log_probs = act(obs, t)
         row = {k: np.zeros((n_envs, *shape), dtype) for k, shape, dtype in (
@@ -93,17 +102,14 @@ def collect(
                 episode_index[j] += 1
                 next_obs, _ = env.reset(seed=_reset_seed(seed, j, int(episode_index[j])))
             new_obs[j] = next_obs
-        for key, value in (("observations", obs), ("actions", actions), ("action_log_probs", log_probs)):
-            streams[key].append(value)
-        for key, value in row.items():
-            streams[key].append(value)
+        for key, value in (("observations", obs), ("actions", actions), ("action_log_probs", log_probs), *row.items()):
+            put(key, t, value)
         obs = new_obs
         on_progress(n_envs)
     for env in envs:
         env.close()
-    # (per_slot, n_envs, ...) -> slot-major streams -> cut to the requested size.
-    out = {k: np.stack(v, axis=1).reshape(n_envs * per_slot, *np.asarray(v[0]).shape[1:])[:transitions]
-           for k, v in streams.items()}
+    # (n_envs, per_slot, ...) -> slot-major streams -> cut to the requested size.
+    out = {k: streams[k].reshape(n_envs * per_slot, *streams[k].shape[2:])[:transitions] for k in KEYS}
     if not out["terminals"][-1]:
         out["timeouts"][-1] = True
     return out
