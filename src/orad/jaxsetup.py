@@ -2,7 +2,10 @@
 
 Compiled programs are cached on disk ($ORAD_HOME/jax-cache) so that a resumed run, a second seed sweep or
 the next evaluation does not pay XLA's compile time again (about 6 s of a 12 s short run on 2 cores).
-Set JAX_COMPILATION_CACHE_DIR to use another folder, or ORAD_JAX_CACHE=0 to turn the cache off.
+Every program is cached, however short its compile: a fresh process (a sweep worker, an `orad attack`) compiles
+dozens of sub-second programs, and caching them all took a fifth off the subprocess-heavy tests for ~4 MB of
+disk. Set ORAD_JAX_CACHE_MIN_COMPILE_S to cache only slower compiles, JAX_COMPILATION_CACHE_DIR to use another
+folder, or ORAD_JAX_CACHE=0 to turn the cache off.
 """
 
 from __future__ import annotations
@@ -23,4 +26,5 @@ def configure() -> None:
 
     if os.environ.get("ORAD_JAX_CACHE", "1") != "0" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", str(orad_home() / "jax-cache"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ.get("ORAD_JAX_CACHE_MIN_COMPILE_S", "0")))
