@@ -76,6 +76,18 @@ def test_training_killed_while_writing_a_checkpoint_resumes_to_the_uninterrupted
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_training_killed_while_writing_its_run_json_starts_again_when_run_again(small_dataset_path, tmp_path):
+    """Killed inside the very first write (run.json, before its rename): the directory holds only that write's
+    temporary file, which must not make the rerun refuse the directory as "not an orad run" (a sweep hit this)."""
+    out = tmp_path / "killed"
+    command = ("train", "--dataset", str(small_dataset_path), "--steps", "100", "--log-every", "50", "--out", str(out))
+    _killed_at("fileio.before_rename:1", *command)
+    assert [f.name.split("-")[0] for f in out.iterdir()] == [".run.json.tmp"]
+    code, err = _main(command)
+    assert code == 0, err
+    assert (out / "policy.msgpack").is_file() and not list(out.glob(".*.tmp-*"))
+
+
 def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_run_again(trained_run, tmp_path):
     run = tmp_path / "run"
     subprocess.run(["cp", "-r", str(trained_run), str(run)], check=True)

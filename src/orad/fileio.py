@@ -20,7 +20,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it replaces `path`, on error it is removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_orphans(path)
+    remove_orphans(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         yield tmp
@@ -34,8 +34,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp.unlink()
 
 
-def _remove_orphans(path: Path) -> None:
+def remove_orphans(path: str | os.PathLike) -> None:
     """Delete temporary files of `path` left by writers that were killed (their process is gone)."""
+    path = Path(path)
     for orphan in path.parent.glob(f".{path.name}.tmp-*"):
         pid = orphan.name.rsplit("-", 1)[-1]
         if not pid.isdigit() or int(pid) == os.getpid():

@@ -74,6 +74,8 @@ class RunDir:
                     "or delete the directory"
                 )
             return True
+        # A writer killed while writing run.json leaves only its temporary file: still a new run, not a stranger.
+        fileio.remove_orphans(self.run_file)
         if self.path.is_dir() and any(self.path.iterdir()):
             raise RunDirError(f"{self.path}: not empty and not an orad run; choose another --out")
         try:
