@@ -26,5 +26,11 @@ def configure() -> None:
 
     if os.environ.get("ORAD_JAX_CACHE", "1") != "0" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", str(orad_home() / "jax-cache"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                          float(os.environ.get("ORAD_JAX_CACHE_MIN_COMPILE_S", "0")))
+        threshold = os.environ.get("ORAD_JAX_CACHE_MIN_COMPILE_S", "0")
+        try:
+            seconds = float(threshold)
+        except ValueError:
+            from orad.errors import ConfigError
+
+            raise ConfigError(f"ORAD_JAX_CACHE_MIN_COMPILE_S must be a number of seconds (got {threshold!r})") from None
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", seconds)

@@ -196,7 +196,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
                f"seeds {list(config.seeds)}, {config.steps} steps -> {run.path}")
     fit = _fit(run, resuming, state, config, config.seeds, algo, algo_config, defense_config, None, env_spec, dataset,
                progress, log, started)
-    save_policy(run, algo, algo_config, fit.state, config.seeds, env_spec.name, dataset, defense_config)
+    save_policy(run, algo, algo_config, fit.state, config.seeds, env_spec, dataset, defense_config)
     result = _write_result(run, fit.step, config.seeds, fit.elapsed, fit.last_metrics)
     log(f"finished: {fit.step} steps x {len(config.seeds)} seed(s) in {fit.elapsed:.1f} s "
         f"({result['updates_per_s']:.0f} updates/s); policy in {run.policy_file}")
@@ -246,7 +246,7 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
             run.truncate_metrics(0)
             run.append_metrics([_without(r, "member", "lam") for r in rows if r["member"] == member])
             member_state = jax.tree.map(lambda x: x[member:member + 1], fit.state)
-            save_policy(run, algo, algo_config, member_state, config.seeds, env_spec.name, dataset,
+            save_policy(run, algo, algo_config, member_state, config.seeds, env_spec, dataset,
                         config.resolved_defense)
             checkpoint.save(run.checkpoint_file, member_state, {"step": fit.step, "elapsed_s": fit.elapsed})
             _write_result(run, fit.step, config.seeds, fit.elapsed,
@@ -381,23 +381,25 @@ def curve_point(algo: Algorithm, algo_config, state, seeds, episodes: int, env_s
     return [(float(r.mean()), float(n.mean())) for r, n in zip(result.returns, result.normalized)]
 
 
-def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env: str, dataset: Dataset,
+def save_policy(run: RunDir, algo: Algorithm, algo_config, state, seeds, env_spec, dataset: Dataset,
                 defense: DefenseConfig | None = None) -> None:
     """The trained actors and critics of all seeds with the data's observation statistics: the normalization
     the policy needs, and the observation range attacks may clip perturbed observations to."""
-    obs_mean, obs_std = dataset.observation_stats()
+    from orad.policy import policy_from_state
+
+    policy = policy_from_state(algo, algo_config, env_spec, seeds, state, dataset)
     meta = {
         "algo": algo.name,
         "algo_config": _jsonable(algo_config),
         "defense": _jsonable(defense or DefenseConfig()),
-        "env": env,
+        "env": env_spec.name,
         "seeds": list(seeds),
-        "obs_mean": obs_mean.tolist(),
-        "obs_std": obs_std.tolist(),
-        "obs_min": dataset.observations.min(axis=0).tolist(),
-        "obs_max": dataset.observations.max(axis=0).tolist(),
+        "obs_mean": policy.obs_mean.tolist(),
+        "obs_std": policy.obs_std.tolist(),
+        "obs_min": policy.obs_min.tolist(),
+        "obs_max": policy.obs_max.tolist(),
     }
-    params = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
+    params = {"actor": policy.actor_params, "critic": policy.critic_params}
     checkpoint.save(run.policy_file, params, meta)
 
 
