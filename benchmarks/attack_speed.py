@@ -37,7 +37,7 @@ def main() -> None:
         buffers = collect(policy, config, seed=0)
         collect_s = time.perf_counter() - started
         started = time.perf_counter()
-        params, _, relative = fit(policy, buffers, config, seed=0)
+        params, _, relative, _ = fit(policy, buffers, config, seed=0)
         return params, relative, collect_s, time.perf_counter() - started
 
     params, relative, collect_s, fit_s = examine_and_fit(policy)

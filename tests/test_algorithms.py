@@ -64,18 +64,20 @@ def test_update_contract(name, kind):
 
 
 def test_defense_terms_are_the_papers_regularizers():
-    """Exact values on a linear critic and actor: lambda * sum_i E[(Q_i(s~,a) - Q_i(s,a))^2] and
-    lambda * E[(pi(s~) - pi(s))^2] (or toward the data action)."""
+    """Exact values on a linear critic and actor: lambda * mean_i E[(Q_i(s~,a) - Q_i(s,a))^2] (summed over i
+    with critic_reduce="sum") and lambda * E[(pi(s~) - pi(s))^2] (or toward the data action)."""
     w = jnp.array([[1.0, -2.0], [0.5, 3.0]])  # two linear critics Q_i(s, a) = w_i . s
     q_fn = lambda obs, action: (obs @ w.T).T  # noqa: E731  (num=2, B)
     obs = jnp.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
     perturbed = obs + jnp.array([[0.1, -0.1], [0.0, 0.1], [-0.1, -0.1]])
     action = jnp.zeros((3, 1))
-    defense = defenses.Defense("critic", 2.0, "clean", None)
-    q, penalty = defenses.critic_terms(defense, q_fn, obs, action, perturbed)
-    np.testing.assert_allclose(q, q_fn(obs, action))
-    expected = 2.0 * sum(((perturbed - obs) @ w[i]) ** 2 for i in range(2)).mean()
-    np.testing.assert_allclose(penalty, expected, rtol=1e-6)
+    per_critic = [(((perturbed - obs) @ w[i]) ** 2).mean() for i in range(2)]
+    for reduce, expected in (("mean", 2.0 * (per_critic[0] + per_critic[1]) / 2),
+                             ("sum", 2.0 * (per_critic[0] + per_critic[1]))):
+        defense = defenses.Defense("critic", 2.0, "clean", None, critic_reduce=reduce)
+        q, penalty = defenses.critic_terms(defense, q_fn, obs, action, perturbed)
+        np.testing.assert_allclose(q, q_fn(obs, action))
+        np.testing.assert_allclose(penalty, expected, rtol=1e-6)
 
     pi_fn = lambda o: jnp.tanh(o[:, :1])  # noqa: E731
     actor_defense = defenses.Defense("actor", 0.5, "clean", None)
@@ -86,6 +88,28 @@ def test_defense_terms_are_the_papers_regularizers():
     _, penalty = defenses.actor_terms(toward_data, pi_fn, obs, perturbed, action + 0.3)
     np.testing.assert_allclose(penalty, 0.5 * ((pi_fn(perturbed) - 0.3) ** 2).mean(), rtol=1e-6)
     assert defenses.critic_terms(defenses.NO_DEFENSE, q_fn, obs, action, None)[1] == 0
+
+
+def test_defense_clean_side_is_a_fixed_target_unless_asked_otherwise():
+    """The gradient of lambda E[(Q(s~,a) - Q(s,a))^2] for a linear Q = w . s: with the clean side fixed (the
+    authors' code) 2 lambda E[(w.(s~-s)) s~]; with gradients through both sides 2 lambda E[(w.(s~-s)) (s~-s)]."""
+    obs = jnp.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    perturbed = obs + jnp.array([[0.1, -0.1], [0.0, 0.1], [-0.1, -0.1]])
+    action = jnp.zeros((3, 1))
+    w = jnp.array([[1.0, -2.0]])
+    gap = (perturbed - obs) @ w[0]
+    for clean_target, expected in (("fixed", 2 * (gap[:, None] * perturbed).mean(0)),
+                                   ("through", 2 * (gap[:, None] * (perturbed - obs)).mean(0))):
+        defense = defenses.Defense("critic", 1.0, "clean", None, clean_target=clean_target)
+        grad = jax.grad(lambda w: defenses.critic_terms(defense, lambda o, a: (o @ w.T).T, obs, action,
+                                                        perturbed)[1])(w)
+        np.testing.assert_allclose(grad[0], expected, rtol=1e-5)
+    # the actor: pi(s) = v . s; fixed: only pi(s~) is pulled toward pi(s)
+    for clean_target, expected in (("fixed", 2 * (gap[:, None] * perturbed).mean(0)),
+                                   ("through", 2 * (gap[:, None] * (perturbed - obs)).mean(0))):
+        defense = defenses.Defense("actor", 1.0, "clean", None, clean_target=clean_target)
+        grad = jax.grad(lambda v: defenses.actor_terms(defense, lambda o: o @ v.T, obs, perturbed, action)[1])(w)
+        np.testing.assert_allclose(grad[0], expected, rtol=1e-5)
 
 
 def test_training_attack_stays_in_the_ball_and_uses_the_current_networks():

@@ -110,11 +110,46 @@ def test_robust_critic_td_error_falls_during_its_fit(trained_run):
     config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
     buffers = collect(policy, config, seed=0)
     assert buffers.obs.shape == (2, 2000, 11)
-    params, td_errors, relative = fit(policy, buffers, config, seed=0)
+    params, td_errors, relative, _ = fit(policy, buffers, config, seed=0)
     assert td_errors.shape == relative.shape == (2, 10)
     assert (relative[:, -1] < 0.2 * relative[:, 0]).all(), relative
     q = robust_q(config)(jax.tree.map(lambda p: p[0], params), buffers.obs[0][:5], buffers.action[0][:5])
     assert q.shape == (5,) and bool(jnp.isfinite(q).all())
+
+
+def _worst_action_gap(q, params, obs, action, eps: float, key, starts: int = 16, steps: int = 20) -> float:
+    """An independent, stronger search than the fit's inner max: many random starts in B(a, eps) ∩ [-1, 1],
+    each climbed by 20 small sign-gradient steps; the largest (Q(s, a^) - Q(s, a))^2 per row, averaged."""
+    lo, hi = jnp.maximum(action - eps, -1.0), jnp.minimum(action + eps, 1.0)
+    q_clean = q(params, obs, action)
+    gap = lambda a: (q(params, obs, a) - q_clean) ** 2  # noqa: E731
+    best = jnp.zeros(obs.shape[0])
+    for k in jax.random.split(key, starts):
+        a = jax.random.uniform(k, action.shape, minval=lo, maxval=hi)
+        for _ in range(steps):
+            a = jnp.clip(a + (eps / 8) * jnp.sign(jax.grad(lambda x: gap(x).sum())(a)), lo, hi)
+        best = jnp.maximum(best, gap(a))
+    return float(best.mean())
+
+
+@pytest.mark.slow
+def test_robust_critic_smoothness_term_is_active_and_smooths_q_r(trained_run):
+    """The action-smoothness term of L_R is > 0 while fitting, and Q_R fitted with it has a smaller worst
+    action gap than Q_R fitted on the same buffer without it (orad <= 0.2 started the inner max at a^ = a,
+    where the gradient is 0: the term was identically 0 and both fits were the same)."""
+    policy = orad.load_policy(trained_run)
+    config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
+    buffers = collect(policy, config, seed=0)
+    smoothed = fit(policy, buffers, config, seed=0)
+    plain = fit(policy, buffers, dataclasses.replace(config, smoothing=0.0), seed=0)
+    assert (smoothed.smoothness > 0).all(), smoothed.smoothness
+    q = robust_q(config)
+    obs, action = buffers.obs[0][:512], buffers.action[0][:512]
+    gaps = {}
+    for name, result in (("smoothed", smoothed), ("plain", plain)):
+        params = jax.tree.map(lambda p: p[0], result.params)
+        gaps[name] = _worst_action_gap(q, params, obs, action, config.action_eps, jax.random.key(7))
+    assert gaps["smoothed"] < 0.8 * gaps["plain"], gaps
 
 
 @pytest.mark.slow
@@ -192,3 +227,4 @@ def test_robust_critic_is_fitted_once_then_read_from_the_cache(trained_run):
     other = dataclasses.replace(config, smoothing=0.5)
     assert cache_file(trained_run, other, 0) != cache_file(trained_run, config, 0)  # settings are part of the key
     assert len(info["relative_td_error_per_chunk"][0]) == 10
+    assert len(info["smoothness_per_chunk"][0]) == 10

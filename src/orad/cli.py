@@ -64,6 +64,11 @@ def _converter(kind, default):
     return None
 
 
+# DefenseConfig field -> its `orad train` flag
+DEFENSE_FLAGS = {"kind": "--defense", "lam": "--lam", **{name: "--defense-" + name.replace("_", "-") for name in (
+    "attack", "eps", "steps", "step_size", "actor_target", "critic_reduce", "clean_target", "actor_divergence")}}
+
+
 def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tuple[str, ...] = (),
                            flags: dict[str, str] | None = None, dest_prefix: str = "") -> None:
     """One --option per dataclass field, typed, with the field's help text and default. `flags` renames
@@ -291,9 +296,7 @@ def cmd_train(args) -> int:
         if given:
             from orad.errors import ConfigError
 
-            flags = {"attack": "--defense-attack", "lam": "--lam", "eps": "--defense-eps", "steps": "--defense-steps",
-                     "step_size": "--defense-step-size", "actor_target": "--defense-actor-target"}
-            raise ConfigError(f"{', '.join(flags.get(n, n) for n in given)} only appl"
+            raise ConfigError(f"{', '.join(DEFENSE_FLAGS[n] for n in given)} only appl"
                               f"{'ies' if len(given) == 1 else 'y'} with --defense critic or --defense actor")
     seeds = args.seeds if args.seeds is not None else ((args.seed,) if args.seed is not None else None)
     overrides = {"algo_config": algo_config, "defense": defense, "algo": algo.name}
@@ -385,11 +388,17 @@ def cmd_attack(args) -> int:
     policy = load_policy(args.run_dir)
     if args.env and get_env(args.env).name != policy.env.name:
         raise OradError(f"{args.run_dir} is a {policy.env.gym_id} run, not {get_env(args.env).gym_id}")
-    robust = None
+    robust, robust_fit = None, None
     if "robust_critic" in names:
         rc_config.validate(policy.env.max_episode_steps)
         params, info = robust_critic_params(policy, args.run_dir, rc_config, seed=args.attack_seed, log=_log(args))
         robust = (robust_q(rc_config), params)
+        # how well Q_R was fitted, per seed: the TD error and the action-smoothness term of L_R, first and last chunk
+        robust_fit = {"config": info["config"], "fit_version": info.get("fit_version", 1), "per_seed": [
+            {"seed": s, "td_error_first": td[0], "td_error_last": td[-1], "relative_td_error_last": rel[-1],
+             "smoothness_first": sm[0], "smoothness_last": sm[-1]}
+            for s, td, rel, sm in zip(policy.seeds, info["td_error_per_chunk"], info["relative_td_error_per_chunk"],
+                                      info["smoothness_per_chunk"])]}
     rows = []
     log = _log(args)
     for eps in args.eps:
@@ -408,7 +417,8 @@ def cmd_attack(args) -> int:
         r["change_vs_clean"] = (r["normalized_mean"] - clean) / abs(clean) if clean else None
     report = {"run_dir": args.run_dir, "env": policy.env.name, "episodes": args.episodes, "env_seed": args.env_seed,
               "attack_seed": args.attack_seed, "pgd_steps": args.steps, "step_size": args.step_size,
-              "reference": args.ref, "results": rows}
+              "reference": args.ref, "results": rows,
+              **({"robust_critic_fit": robust_fit} if robust_fit else {})}
     tag = "_".join(names) + "_eps" + "_".join(f"{e:g}" for e in args.eps)
     fileio.write_json(Path(args.run_dir).expanduser() / "attacks" / f"{tag}_{args.episodes}ep.json", report)
     if args.json:
@@ -421,6 +431,13 @@ def cmd_attack(args) -> int:
             change = f"{100 * r['change_vs_clean']:+.0f}%" if r["change_vs_clean"] is not None else "-"
             print(f"{r['attack']:>15} {r['eps']:>6g} {r['return_mean']:>9.1f} {r['normalized_mean']:>11.2f} "
                   f"{r['normalized_std']:>7.2f} {change:>9}")
+        if any(r["attack"] == "actor" for r in rows):
+            print(f"actor attack maximizes: {policy.algo.actor_divergence}")
+        if robust_fit:
+            for row in robust_fit["per_seed"]:
+                print(f"Q_R seed {row['seed']}: TD error {row['td_error_first']:.3g} -> {row['td_error_last']:.3g} "
+                      f"(relative {row['relative_td_error_last']:.3g}), smoothness term {row['smoothness_first']:.3g} "
+                      f"-> {row['smoothness_last']:.3g}")
     return 0
 
 
@@ -527,9 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="several seeds in one run, e.g. 0,1,2,3,4")
     defense_options = train.add_argument_group(
         "defense (a regularizer on J(Q) or J(pi) fed by a training attack on the replay samples)")
-    _add_dataclass_options(defense_options, DefenseConfig, dest_prefix="defense_", flags={
-        "kind": "--defense", "attack": "--defense-attack", "lam": "--lam", "eps": "--defense-eps",
-        "steps": "--defense-steps", "step_size": "--defense-step-size", "actor_target": "--defense-actor-target"})
+    _add_dataclass_options(defense_options, DefenseConfig, dest_prefix="defense_", flags=DEFENSE_FLAGS)
     _add_algorithm_options(train)
     train.add_argument("--json", action="store_true", help="print the result as JSON")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")

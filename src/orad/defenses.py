@@ -10,10 +10,17 @@ they are at that step (no gradient flows into s~):
                      (actor_target="data": E[(pi(s~) - a)^2], pulling pi(s~) to the dataset action, the
                      variant in the authors' code)
 
-For twin critics the critic term is applied to every critic (summed, like J(Q) itself); squared errors are
-averaged over the batch and, for actions, over action dimensions (the MSE of the BC term). Clean and
-perturbed rows go through the networks as one batch of 2B rows, so J and the regularizer share one forward
-pass. Any attack that needs no environment can train: random, random_uniform, critic, actor.
+Where the paper is silent, the defaults follow the authors' code (docs/FIDELITY.md; the other choice stays an
+option, and run.json records which a run used):
+  - twin critics: the critic term is the MEAN over the critics of E[(Q_i(s~, a) - Q_i(s, a))^2]
+    (`critic_reduce="sum"`: summed, orad <= 0.2, which doubles the effective lambda);
+  - the clean side is a fixed target: no gradient flows through Q(s, a) or pi(s) in the regularizer, only
+    through the perturbed side (`clean_target="through"`: both sides move, orad <= 0.2);
+  - the actor attack that trains a defense maximizes the algorithm's own divergence (the Gaussian KL for
+    CQL, as at evaluation; `actor_divergence="squared_distance"`: the squared action distance, orad <= 0.2).
+Squared errors are averaged over the batch and, for actions, over action dimensions (the MSE of the BC term).
+Clean and perturbed rows go through the networks as one batch of 2B rows, so J and the regularizer share one
+forward pass. Any attack that needs no environment can train: random, random_uniform, critic, actor.
 
 An algorithm calls `perturb` to get s~ and `critic_terms` / `actor_terms` inside its loss functions; with
 `kind="none"` both return the plain values and a zero penalty, so undefended training is the same code.
@@ -35,6 +42,11 @@ from orad.options import option
 DEFENSES = ("none", "critic", "actor")
 TRAINING_ATTACKS = ("random", "random_uniform", "critic", "actor")  # robust_critic needs the test env
 DEFAULT_ATTACK = {"critic": "critic", "actor": "actor"}
+# The conventions orad <= 0.2 used (before they were made the authors' code's): a run.json or a results store
+# written then lacks these fields, and they are read back as these values, never as today's defaults.
+CONVENTIONS = {"critic_reduce": ("mean", "sum"), "clean_target": ("fixed", "through"),
+               "actor_divergence": ("auto", "squared_distance")}  # field: (default, alternative)
+LEGACY_CONVENTIONS = {"critic_reduce": "sum", "clean_target": "through", "actor_divergence": "squared_distance"}
 
 
 @dataclass(frozen=True)
@@ -50,6 +62,12 @@ class DefenseConfig:
     step_size: float = option(0.01, "PGD step of the training attack")
     actor_target: str = option("clean", "actor defense pulls pi(s~) toward: clean (pi(s), the paper) or data "
                                         "(the dataset action, the authors' code)")
+    critic_reduce: str = option("mean", "critic defense over twin critics: mean (the authors' code) or sum "
+                                        "(orad <= 0.2; doubles the effective lambda)")
+    clean_target: str = option("fixed", "the clean side Q(s, a) / pi(s) of the regularizer: fixed (no gradient, "
+                                        "the authors' code) or through (gradient through both sides, orad <= 0.2)")
+    actor_divergence: str = option("auto", "actor training attack maximizes: auto (the algorithm's own: the KL "
+                                           "for CQL's Gaussian actor, as at evaluation) or squared_distance")
 
     @property
     def training_attack(self) -> str:
@@ -68,6 +86,10 @@ class DefenseConfig:
             raise ConfigError(f"--lam must be a non-negative number (got {self.lam!r})")
         if self.actor_target not in ("clean", "data"):
             raise ConfigError(f"--defense-actor-target must be clean or data (got {self.actor_target!r})")
+        for name, allowed in CONVENTIONS.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"--defense-{name.replace('_', '-')} must be {' or '.join(allowed)} "
+                                  f"(got {getattr(self, name)!r})")
         for name, value in (("eps", self.eps), ("step-size", self.step_size)):
             if not isinstance(value, (int, float)) or not value >= 0 or value == float("inf"):
                 raise ConfigError(f"--defense-{name} must be a non-negative number (got {value!r})")
@@ -80,6 +102,11 @@ class DefenseConfig:
         return AttackConfig(eps=self.eps, steps=self.steps, step_size=self.step_size)
 
 
+def upgrade_legacy(defense: dict) -> dict:
+    """A DefenseConfig's JSON as orad <= 0.2 wrote it (no convention fields), with the conventions it used."""
+    return {**LEGACY_CONVENTIONS, **defense}
+
+
 class Defense(NamedTuple):
     """A defense ready for an algorithm's update; `perturb(state, obs, key) -> s~` (no gradient)."""
 
@@ -87,6 +114,8 @@ class Defense(NamedTuple):
     lam: float
     actor_target: str
     perturb: Callable[[Any, jnp.ndarray, jax.Array], jnp.ndarray] | None
+    critic_reduce: str = "mean"
+    clean_target: str = "fixed"
 
 
 NO_DEFENSE = Defense("none", 0.0, "clean", None)
@@ -98,15 +127,17 @@ def make_defense(config: DefenseConfig, algo, algo_config, lower=None, upper=Non
     config.validate()
     if config.kind == "none":
         return NO_DEFENSE
-    model = AttackModel(actor=lambda p, obs: algo.attack_actor(algo_config, p, obs),
-                        q=lambda p, obs, a: algo.q_value(algo_config, p, obs, a))
+    model = algo.attack_model(algo_config)
+    if config.actor_divergence == "squared_distance":  # orad <= 0.2 trained every actor defense this way
+        model = model._replace(action_divergence=None)
     attack = make_attack(config.training_attack, model, config.attack_config, lower, upper)
 
     def perturb(state, obs, key):
         params = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
         return jax.lax.stop_gradient(attack(jax.lax.stop_gradient(params), obs, key))
 
-    return Defense(config.kind, float(config.lam), config.actor_target, perturb)
+    return Defense(config.kind, float(config.lam), config.actor_target, perturb, config.critic_reduce,
+                   config.clean_target)
 
 
 def critic_perturbation(defense: Defense, state, obs: jnp.ndarray, key: jax.Array) -> jnp.ndarray | None:
@@ -119,13 +150,21 @@ def actor_perturbation(defense: Defense, state, obs: jnp.ndarray, key: jax.Array
     return defense.perturb(state, obs, key) if defense.kind == "actor" else None
 
 
+def _anchor(defense: Defense, clean):
+    """The clean side of a regularizer: a fixed target, or (clean_target="through") a term with a gradient."""
+    return jax.tree.map(jax.lax.stop_gradient, clean) if defense.clean_target == "fixed" else clean
+
+
 def critic_terms(defense: Defense, q_fn, obs, action, perturbed):
-    """(Q(s, a), lambda_Q * sum_i E[(Q_i(s~, a) - Q_i(s, a))^2]) with `q_fn(obs, action) -> (num, B)`."""
+    """(Q(s, a), lambda_Q * mean_i E[(Q_i(s~, a) - Q_i(s, a))^2]) with `q_fn(obs, action) -> (num, B)`
+    (sum over i with critic_reduce="sum"). The returned Q(s, a) keeps its gradient for J(Q)."""
     if perturbed is None:
         return q_fn(obs, action), jnp.zeros(())
     q = q_fn(jnp.concatenate([obs, perturbed]), jnp.concatenate([action, action]))
     q_clean, q_perturbed = jnp.split(q, 2, axis=-1)
-    return q_clean, defense.lam * ((q_perturbed - q_clean) ** 2).mean(axis=-1).sum()
+    per_critic = ((q_perturbed - _anchor(defense, q_clean)) ** 2).mean(axis=-1)
+    reduced = per_critic.sum() if defense.critic_reduce == "sum" else per_critic.mean()
+    return q_clean, defense.lam * reduced
 
 
 def actor_terms(defense: Defense, net_fn, obs, perturbed, data_action, action_of=lambda out: out):
@@ -139,7 +178,7 @@ def actor_terms(defense: Defense, net_fn, obs, perturbed, data_action, action_of
     out = net_fn(jnp.concatenate([obs, perturbed]))
     out_clean = jax.tree.map(lambda x: x[: obs.shape[0]], out)
     pi_perturbed = action_of(jax.tree.map(lambda x: x[obs.shape[0]:], out))
-    target = data_action if defense.actor_target == "data" else action_of(out_clean)
+    target = data_action if defense.actor_target == "data" else _anchor(defense, action_of(out_clean))
     return out_clean, defense.lam * ((pi_perturbed - target) ** 2).mean()
 
 

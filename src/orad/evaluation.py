@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad.attacks import AttackConfig, AttackModel, make_attack
+from orad.attacks import AttackConfig, make_attack
 from orad.envs import make_env
 from orad.errors import ConfigError
 from orad.faults import kill_point
@@ -36,6 +36,7 @@ class EvalResult:
     attack: str = "clean"
     eps: float = 0.0
     max_perturbation: float = 0.0  # largest |s~ - s|_inf applied, normalized units (checked <= eps)
+    divergence: str = ""  # for the actor attack: what it maximized (gaussian_kl or squared_distance)
 
     def summary(self) -> dict:
         return {
@@ -50,6 +51,7 @@ class EvalResult:
             "attack": self.attack,
             "eps": self.eps,
             "max_perturbation": self.max_perturbation,
+            **({"divergence": self.divergence} if self.divergence else {}),
             "per_seed": [
                 {"seed": s, "return_mean": float(r.mean()), "normalized_mean": float(n.mean()),
                  "length_mean": float(l.mean())}
@@ -81,7 +83,7 @@ def attacked_actor(policy: Policy, attack: str, config: AttackConfig, attack_see
     else:
         lower, upper = policy.obs_bounds_normalized if config.clip_to_data_range else (None, None)
         robust_q, robust_params = robust_critic if robust_critic is not None else (None, None)
-        model = AttackModel(actor=policy.attack_actor, q=policy.q_value, robust_q=robust_q)
+        model = policy.algo.attack_model(policy.algo_config, robust_q=robust_q)
         attack_fn = make_attack(attack, model, config, jnp.asarray(lower) if lower is not None else None,
                                 jnp.asarray(upper) if upper is not None else None)
         if robust_params is not None:
@@ -146,4 +148,5 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     if max_perturbation > attack_config.eps + 1e-5:  # the threat model is checked, not assumed
         raise AssertionError(f"attack {attack} left the eps-ball: |s~ - s| = {max_perturbation} > {attack_config.eps}")
     return EvalResult(spec.name, policy.seeds, returns, lengths, normalized_score(spec, returns, reference), reference,
-                      attack, attack_config.eps if attack != "clean" else 0.0, max_perturbation)
+                      attack, attack_config.eps if attack != "clean" else 0.0, max_perturbation,
+                      policy.algo.actor_divergence if attack == "actor" else "")

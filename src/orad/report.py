@@ -25,7 +25,8 @@ Written:
     training_cost.md / .png  training wall-clock and updates/s per method (hours per 500k steps, the
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
-    summary.json             every number above
+    paper_comparison.md      the store against the paper's reported numbers, cell by cell (report_paper.py)
+    summary.json             every number above, and the protocol every table and figure states
 """
 
 from __future__ import annotations
@@ -39,6 +40,8 @@ import numpy as np
 
 from orad import fileio, stats
 from orad.attacks import ATTACKS
+from orad.defenses import CONVENTIONS, LEGACY_CONVENTIONS
+from orad.experiments.spec import LEGACY_PROTOCOL
 from orad.errors import ConfigError
 from orad.experiments.store import Store
 
@@ -47,10 +50,29 @@ PAPER_EPS = 0.05
 
 
 def method_name(config: dict) -> str:
+    """'TD3+BC', 'TD3+BC + critic defense (critic)'; a defense trained with conventions other than the
+    defaults (orad.defenses) says which, so runs made differently are never pooled."""
     title = TITLES.get(config["algo"], config["algo"])
     if config["defense"] == "none":
         return title
-    return f"{title} + {config['defense']} defense ({config['training_attack']})"
+    notes = convention_notes(config)
+    return f"{title} + {config['defense']} defense ({config['training_attack']}{'; ' + ', '.join(notes) if notes else ''})"
+
+
+def convention_notes(config: dict) -> list[str]:
+    """The non-default defense conventions of a store row's config that change its training."""
+    from orad.algos import get_algorithm
+
+    used = {k: config.get(k, LEGACY_CONVENTIONS[k]) for k in CONVENTIONS}
+    notes = []
+    if config["defense"] == "critic" and used["critic_reduce"] == "sum":
+        notes.append("twin sum")
+    if used["clean_target"] == "through":
+        notes.append("clean side trained")
+    if (config["training_attack"] == "actor" and used["actor_divergence"] == "squared_distance"
+            and get_algorithm(config["algo"]).actor_divergence != "squared_distance"):
+        notes.append("squared-distance actor attack")
+    return notes
 
 
 def evaluation_name(attack: str, eps: float) -> str:
@@ -78,6 +100,8 @@ class Collected:
     evaluations: list  # [(name, attack, eps)], clean first
     datasets: list
     select: str
+    methods: dict = field(default_factory=dict)  # {method: {"algo", "defense", "training_attack"}}
+    protocol: dict = field(default_factory=dict)  # how the numbers were made (see `_protocol`)
 
     @property
     def attacks(self) -> list[str]:
@@ -109,11 +133,16 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     # by_lam[method][dataset][lam] = Cell for that lambda
     by_lam: dict = defaultdict(lambda: defaultdict(dict))
     evaluations: dict = {}
+    meta: dict = {}
+    used_runs, used_evals = [], []
     for row in evals:
         run = runs.get(row["run_key"])
         if run is None:
             continue
         config = json.loads(run["config"])
+        meta[method_name(config)] = {k: config[k] for k in ("algo", "defense", "training_attack")}
+        used_runs.append({**config, "data": json.loads(run.get("data") or "null")})
+        used_evals.append(row)
         name = evaluation_name(row["attack"], row["eps"])
         evaluations[name] = (name, row["attack"], 0.0 if row["attack"] == "clean" else row["eps"])
         cell = by_lam[method_name(config)][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
@@ -122,7 +151,7 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
                                      "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
     if not by_lam:
         raise ConfigError(f"{store_path}: no finished runs with evaluations yet")
-    order = ["clean", *ATTACKS]  # the paper's order: random, critic, robust critic, actor
+    order = ["clean", *ATTACKS, WORST]  # the paper's order: random, critic, robust critic, actor
     ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
     attacked = [n for n, a, _ in ordered if a != "clean"]
 
@@ -140,10 +169,95 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
                 best = Cell(best.lam, {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in best.scores.items()},
                             {s: r for s, r in best.runs.items() if s != 0})
             cells[method][dataset] = best
+    ordered += _add_worst_case(cells, ordered)
     algos = list(TITLES)
     methods = sorted(cells, key=lambda m: (next((i for i, a in enumerate(algos) if TITLES[a] == m.split(" + ")[0]),
                                                  len(algos)), " + " in m, m))
-    return Collected({m: cells[m] for m in methods}, ordered, sorted({d for ds in cells.values() for d in ds}), select)
+    datasets = sorted({d for ds in cells.values() for d in ds})
+    return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
+                     _protocol(used_runs, used_evals, datasets, select))
+
+
+WORST = "worst"  # the per-run lowest score over every attack at one eps (SA-DDPG's "strongest attack")
+
+
+def _add_worst_case(cells: dict, evaluations: list) -> list:
+    """Add, for each eps, the evaluation worst@eps: per run (seed), the lowest score over all the attacks the
+    store has at that eps, for the runs evaluated under every one of them. Returns the new evaluations."""
+    added = []
+    for eps in sorted({e for _, a, e in evaluations if a != "clean"}):
+        names = [n for n, a, e in evaluations if a != "clean" and e == eps]
+        worst_name = evaluation_name(WORST, eps)
+        for by_dataset in cells.values():
+            for cell in by_dataset.values():
+                seeds = set.intersection(*(set(cell.scores.get(n, {})) for n in names))
+                if seeds:
+                    cell.scores[worst_name] = {s: min(cell.scores[n][s] for n in names) for s in sorted(seeds)}
+        if len(names) > 1:
+            added.append((worst_name, WORST, eps))
+    return added
+
+
+def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], select: str) -> dict:
+    """What a reader needs to compare these numbers with another table: training steps, seeds, evaluation
+    episodes, eps and PGD, lambdas and their selection, the datasets' build and the reference scores."""
+    from orad.experiments.spec import canonical_protocol
+
+    attacked = [json.loads(r["protocol"]) for r in evals if r["protocol"] and r["attack"] != "clean"]
+    canonical = [(r["attack"], json.loads(canonical_protocol(r["attack"], r["protocol"]))) for r in evals]
+    algo_of_run = {}  # the actor attack's divergence per algorithm, as stored
+    for config, (attack, settings) in zip(configs, canonical):
+        if attack == "actor":
+            algo_of_run.setdefault(TITLES.get(config["algo"], config["algo"]), set()).add(settings["divergence"])
+    steps: dict = {}
+    for c in configs:
+        steps.setdefault(TITLES.get(c["algo"], c["algo"]), set()).add(c["steps"])
+    def provenance(dataset: str) -> str:
+        records = {json.dumps(c["data"], sort_keys=True) for c in configs if c["dataset"] == dataset and c["data"]}
+        if not records:
+            return "not recorded (a store written by orad <= 0.2)"
+        parts = []
+        for record in map(json.loads, sorted(records)):
+            origin = (f"built from orad zoo v{record['zoo_version']} (D4RL protocol on gymnasium v5)"
+                      if "zoo_version" in record else "a file")
+            parts.append(f"{origin}, {record['transitions']} transitions, sha256 {record['sha256'][:12]}")
+        return "; ".join(parts)
+
+    return {
+        "training_steps": {k: sorted(v) for k, v in steps.items()},
+        "seeds": sorted({c["seed"] for c in configs}),
+        "episodes": sorted({r["episodes"] for r in evals}),
+        "eps": sorted({r["eps"] for r in evals if r["attack"] != "clean"}),
+        "pgd_steps": sorted({p.get("pgd_steps") for p in attacked if "pgd_steps" in p}),
+        "step_size": sorted({str(p.get("step_size")) for p in attacked if "step_size" in p}),
+        "actor_attack_divergence": {k: sorted(v) for k, v in algo_of_run.items()},
+        "robust_critic_q_r": sorted({settings["q_r"] for attack, settings in canonical if attack == "robust_critic"}),
+        "lambdas": sorted({c["lam"] for c in configs if c["defense"] != "none"}),
+        "lambda_selection": select,
+        "datasets": {d: provenance(d) for d in datasets},
+        "normalization": "D4RL reference scores (REF_MIN_SCORE / REF_MAX_SCORE of D4RL's v2 datasets)",
+    }
+
+
+def protocol_caption(protocol: dict) -> str:
+    """One sentence stating the protocol, for every table and figure."""
+    if not protocol:
+        return ""
+    steps = "; ".join(f"{k} {'/'.join(f'{s // 1000}k' for s in v)}" for k, v in protocol["training_steps"].items())
+    lams = ", ".join(f"{x:g}" for x in protocol["lambdas"]) or "-"
+    zoo = sorted({v.split(",")[0] for v in protocol["datasets"].values()})
+    divergences = "; ".join(f"{k} {'/'.join(v)}" for k, v in protocol.get("actor_attack_divergence", {}).items())
+    q_r = protocol.get("robust_critic_q_r", [])
+    q_r_text = ("" if not q_r else " Q_R of the robust critic attack: " + ", ".join(
+        "fitted by orad <= 0.2 (its smoothness term was identically 0)" if k == LEGACY_PROTOCOL["robust_critic"]["q_r"]
+        else f"fit {k}" for k in q_r) + ".")
+    return (f"Protocol: training steps {steps} (the paper: 500k); {len(protocol['seeds'])} seed(s) "
+            f"(the paper: 5); {'/'.join(str(e) for e in protocol['episodes'])} evaluation episodes per seed; "
+            f"PGD {'/'.join(str(s) for s in protocol['pgd_steps']) or '-'} steps of "
+            f"{'/'.join(protocol['step_size']) or '-'} at eps {', '.join(f'{e:g}' for e in protocol['eps']) or '-'}; "
+            f"lambda {lams} ({protocol['lambda_selection']} selection); datasets: {'; '.join(zoo)}; "
+            f"normalized with {protocol['normalization']}."
+            + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text)
 
 
 def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
@@ -191,7 +305,8 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
         groups["overall"] = list(data.datasets)
 
     summary: dict = {
-        "store": str(store_path), "lambda_selection": select, "datasets": data.datasets, "table_eps": data.table_eps,
+        "store": str(store_path), "protocol": data.protocol, "protocol_caption": protocol_caption(data.protocol),
+        "lambda_selection": select, "datasets": data.datasets, "table_eps": data.table_eps,
         "evaluations": [n for n, _, _ in data.evaluations],
         "lambda": {m: {d: c.lam for d, c in data.cells[m].items()} for m in methods},
         "table1": {"datasets": shared, "methods": {}},
@@ -228,8 +343,12 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
                                            "hours_per_500k_std": float(hours.std()),
                                            "wall_clock_s": float(np.mean([r["wall_clock_s"] for r in runs]))}
     summary["improvement"] = _improvements(data, methods, reps)
+    from orad import report_paper
+
+    summary["paper_comparison"] = report_paper.compare(data, reps)
 
     fileio.write_json(out / "summary.json", summary)
+    (out / "paper_comparison.md").write_text(report_paper.render(summary["paper_comparison"], data))
     (out / "table1.md").write_text(_table1(summary, data, markdown=True))
     (out / "table1.tex").write_text(_table1(summary, data, markdown=False))
     (out / "aggregate.md").write_text(_aggregate_table(summary, data))
@@ -238,11 +357,12 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     (out / "training_cost.md").write_text(_cost_table(summary))
     from orad import report_figures
 
-    report_figures.aggregate(summary, data.table_evaluations, out / "aggregate.png")
-    report_figures.robustness(summary, out / "robustness.png")
-    report_figures.profiles(data, full, out / "profiles.png", reps)
-    report_figures.training_cost(summary, out / "training_cost.png")
-    report_figures.learning_curves(data, out / "learning_curves.png")
+    note = summary["protocol_caption"]
+    report_figures.aggregate(summary, data.table_evaluations, out / "aggregate.png", note)
+    report_figures.robustness(summary, out / "robustness.png", note)
+    report_figures.profiles(data, full, out / "profiles.png", reps, note)
+    report_figures.training_cost(summary, out / "training_cost.png", note)
+    report_figures.learning_curves(data, out / "learning_curves.png", note)
     return out
 
 
@@ -302,9 +422,10 @@ def _table1(summary: dict, data: Collected, markdown: bool) -> str:
     rows = []
     for m, entry in summary["table1"]["methods"].items():
         rows.append([m] + [_interval(entry.get(n), clean=entry.get("clean") if n != "clean" else None) for n in names])
-    caption = (f"IQM of normalized scores over the {len(shared)} dataset(s) every method has "
-               f"({', '.join(shared)}) x seeds, 95% stratified-bootstrap CI, change against clean; "
-               f"eps {summary['table_eps']}; lambda selection: {summary['lambda_selection']}.")
+    caption = (f"orad (not the paper's numbers: see paper_comparison.md): IQM of normalized scores over the "
+               f"{len(shared)} dataset(s) every method has ({', '.join(shared)}) x seeds, 95% stratified-bootstrap "
+               f"CI, change against clean; eps {summary['table_eps']}; worst@eps: per run the lowest score over "
+               f"the attacks at that eps. {summary['protocol_caption']}")
     return _rows_table(["method"] + names, rows, markdown, caption)
 
 
@@ -314,7 +435,7 @@ def _aggregate_table(summary: dict, data: Collected) -> str:
     if not methods:
         return "No method covers every dataset of the store: no aggregate (see table1.md and per_task.md).\n"
     parts = [f"IQM, mean and median [95% CI] of the methods that cover every dataset ({len(data.datasets)}), "
-             f"per dataset type and overall; eps {summary['table_eps']}.", ""]
+             f"per dataset type and overall; eps {summary['table_eps']}. {summary['protocol_caption']}", ""]
     for group, by_method in summary["aggregate"]["groups"].items():
         for metric in stats.METRICS:
             rows = [[m] + [_interval(by_method[m].get(n), metric) for n in names] for m in methods]
@@ -324,7 +445,8 @@ def _aggregate_table(summary: dict, data: Collected) -> str:
 
 def _per_task(summary: dict, data: Collected) -> str:
     names = [n for n, _, _ in data.evaluations]
-    lines = ["Mean +- std of normalized scores over seeds, per dataset and method (lambda as selected).", ""]
+    lines = ["Mean +- std of normalized scores over seeds, per dataset and method (lambda as selected). "
+             + summary["protocol_caption"], ""]
     for dataset in data.datasets:
         lines += [f"### {dataset}", "", "| method | lambda | " + " | ".join(names) + " |",
                   "|" + "---|" * (len(names) + 2)]
@@ -341,7 +463,7 @@ def _per_task(summary: dict, data: Collected) -> str:
 
 def _improvement_table(summary: dict) -> str:
     lines = ["Probability of improvement P(defended > undefended) over runs and tasks, 95% CI "
-             "(attacked: every attack at the table eps counts as a task).", "",
+             "(attacked: every attack at the table eps counts as a task). " + summary["protocol_caption"], "",
              "| method | against | clean | attacked |", "|---|---|---|---|"]
     for m, entry in summary["improvement"].items():
         cells = [f"{entry[k]['value']:.2f} [{entry[k]['low']:.2f}, {entry[k]['high']:.2f}]" if k in entry else "-"
@@ -352,7 +474,7 @@ def _improvement_table(summary: dict) -> str:
 
 def _cost_table(summary: dict) -> str:
     lines = ["Training cost per method (this machine's runs; the paper: TD3+BC 3.05 h, actor defense 4.55 h, "
-             "critic defense 5.56 h per 500k steps on its GPU).", "",
+             "critic defense 5.56 h per 500k steps on its GPU). " + summary["protocol_caption"], "",
              "| method | runs | updates/s | hours per 500k steps | mean wall-clock of a run (s) |",
              "|---|---:|---:|---:|---:|"]
     for m, c in summary["training_cost"].items():

@@ -22,13 +22,20 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> None:
-    fig.tight_layout()
+def _save(fig, path: Path, note: str = "", bottom: float = 0.0) -> None:
+    """Write the figure with `note` (the protocol the numbers were made with) as a footer."""
+    import textwrap
+
+    lines = textwrap.wrap(note, width=int(fig.get_figwidth() * 17)) if note else []
+    margin = 0.012 * len(lines) * 10 / max(fig.get_figheight(), 1.0)
+    if lines:
+        fig.text(0.005, 0.005, "\n".join(lines), fontsize=5.5, va="bottom", ha="left", color="0.3")
+    fig.tight_layout(rect=(0, bottom + margin, 1, 1))
     fig.savefig(path, dpi=110)
     _pyplot().close(fig)
 
 
-def aggregate(summary: dict, evaluations: list[str], path: Path) -> None:
+def aggregate(summary: dict, evaluations: list[str], path: Path, note: str = "") -> None:
     """Rows: dataset types and overall; columns: IQM, mean, median; bars per evaluation and method, with CIs."""
     groups, methods = summary["aggregate"]["groups"], summary["aggregate"]["methods"]
     if not methods or not groups:
@@ -55,13 +62,12 @@ def aggregate(summary: dict, evaluations: list[str], path: Path) -> None:
             ax.set_title(f"{group}: {metric}", fontsize=9)
     axes[0][0].set_ylabel("normalized score (95% CI)")
     handles, labels = axes[0][0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="lower center", ncol=min(len(methods), 3), fontsize=7)
-    fig.tight_layout(rect=(0, 0.06 + 0.02 * (len(methods) // 3), 1, 1))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(methods), 3), fontsize=7,
+               bbox_to_anchor=(0.5, 0.03 if note else 0.0))
+    _save(fig, path, note, bottom=0.06 + 0.02 * (len(methods) // 3))
 
 
-def robustness(summary: dict, path: Path) -> None:
+def robustness(summary: dict, path: Path, note: str = "") -> None:
     """One panel per attack: overall IQM against eps (0 = clean) per method, with its 95% CI band."""
     attacks = list(dict.fromkeys(a for curves in summary["robustness"].values() for a in curves))
     if not attacks:
@@ -80,10 +86,10 @@ def robustness(summary: dict, path: Path) -> None:
         ax.set_xlabel("eps (normalized observation units)")
     axes[0][0].set_ylabel("IQM normalized score, all datasets")
     axes[0][-1].legend(fontsize=7)
-    _save(fig, path)
+    _save(fig, path, note)
 
 
-def profiles(data, methods: list[str], path: Path, reps: int) -> None:
+def profiles(data, methods: list[str], path: Path, reps: int, note: str = "") -> None:
     """Performance profiles over all datasets: clean, and attacked (each attack at the table eps a task)."""
     from orad.report import score_matrix
 
@@ -110,10 +116,10 @@ def profiles(data, methods: list[str], path: Path, reps: int) -> None:
         ax.set_xlabel("normalized score tau")
     axes[0][0].set_ylabel("fraction of runs with score > tau")
     axes[0][-1].legend(fontsize=7)
-    _save(fig, path)
+    _save(fig, path, note)
 
 
-def training_cost(summary: dict, path: Path) -> None:
+def training_cost(summary: dict, path: Path, note: str = "") -> None:
     """Hours per 500k training steps per method (mean +- std over runs), the paper's unit."""
     costs = summary["training_cost"]
     if not costs:
@@ -125,10 +131,10 @@ def training_cost(summary: dict, path: Path) -> None:
            yerr=[costs[m]["hours_per_500k_std"] for m in methods], capsize=3, color="tab:gray")
     ax.set_xticks(range(len(methods)), methods, rotation=25, ha="right", fontsize=7)
     ax.set_ylabel("hours per 500k steps (one CPU core)")
-    _save(fig, path)
+    _save(fig, path, note)
 
 
-def learning_curves(data, path: Path) -> None:
+def learning_curves(data, path: Path, note: str = "") -> None:
     """Clean normalized score against training step: one panel per dataset, mean +- std over seeds."""
     curves: dict = {}
     for dataset in data.datasets:
@@ -157,4 +163,4 @@ def learning_curves(data, path: Path) -> None:
         ax.set_visible(False)
     axes[0][0].set_ylabel("clean normalized score")
     axes[0][0].legend(fontsize=7)
-    _save(fig, path)
+    _save(fig, path, note)

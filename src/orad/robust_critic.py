@@ -7,6 +7,11 @@ authors' code: 100k with Gaussian exploration noise 0.1 and 150k TD steps), then
 with a target network (Polyak tau) and the inner max by PGD on the action (inside the action bound). The
 next action is the deployed policy's own pi(s'), so Q_R estimates the value of the policy under attack.
 Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit them.
+
+The inner PGD starts at a uniform random point of B(a, eps_a), not at a: at a^ = a the gradient of
+(Q_R(s, a^) - Q_R(s, a))^2 is exactly 0, sign(0) = 0, and sign-PGD would never move (orad <= 0.2 did that, so
+its Q_R was fitted by plain TD; FIT_VERSION is part of the cache key, so no such cache is reused). The fit
+records, per chunk, the TD error and the smoothness term, so a zero term cannot go unnoticed again.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +33,10 @@ from orad.errors import ConfigError
 from orad.nets import CriticEnsemble
 from orad.options import option
 from orad.policy import Policy
+
+# Changes whenever the same settings would fit a different Q_R (2: the inner max starts at a random point of the
+# action ball). Part of the cache key and of the evaluation protocol stored with robust-critic results.
+FIT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -57,7 +67,9 @@ class RobustCriticConfig:
         return self
 
     def key(self) -> str:
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:12]
+        """The cache key: settings and FIT_VERSION (a Q_R fitted by other code is never reused)."""
+        settings = {**asdict(self), "fit_version": FIT_VERSION}
+        return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
 
 
 def _q_net(config: RobustCriticConfig) -> CriticEnsemble:
@@ -120,23 +132,32 @@ def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> replay.Tra
     )
 
 
-def _max_action_gap(q, params, obs, action, config: RobustCriticConfig):
-    """max over a^ in B(a, eps_a) ∩ [-1, 1] of (Q_R(s, a^) - Q_R(s, a))^2, the inner max found by PGD."""
+def max_action_gap(q, params, obs, action, key, config: RobustCriticConfig):
+    """E over the batch of max_{a^ in B(a, eps_a) ∩ [-1, 1]} (Q_R(s, a^) - Q_R(s, a))^2, the inner max by
+    sign-PGD from a uniform random start in the ball (see the module text: a start at a^ = a never moves)."""
     lo = jnp.maximum(action - config.action_eps, -1.0)
     hi = jnp.minimum(action + config.action_eps, 1.0)
     q_clean = jax.lax.stop_gradient(q(params, obs, action))
     gap = lambda a: ((q(params, obs, a) - q_clean) ** 2).sum()  # noqa: E731
     step = 2.5 * config.action_eps / max(config.action_steps, 1)
+    start = jax.random.uniform(key, action.shape, minval=lo, maxval=hi)
     a_hat = jax.lax.fori_loop(
-        0, config.action_steps, lambda _, a: jnp.clip(a + step * jnp.sign(jax.grad(gap)(a)), lo, hi), action
+        0, config.action_steps, lambda _, a: jnp.clip(a + step * jnp.sign(jax.grad(gap)(a)), lo, hi), start
     )
     a_hat = jax.lax.stop_gradient(a_hat)
     return ((q(params, obs, a_hat) - q(params, obs, action)) ** 2).mean()
 
 
+class FitResult(NamedTuple):
+    params: Any  # Q_R parameters, leading axis = seeds
+    td_error: np.ndarray  # (S, chunks) mean squared TD error per chunk
+    relative_td_error: np.ndarray  # (S, chunks) squared TD error over squared targets
+    smoothness: np.ndarray  # (S, chunks) the action-smoothness term max_a^ (Q_R(s,a^) - Q_R(s,a))^2
+
+
 def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, seed: int, chunks: int = 10):
-    """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, TD and relative TD error
-    per chunk)."""
+    """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
+    squared TD error, the relative TD error and the smoothness term, each (S, chunks))."""
     q = robust_q(config)
     adam = optax.adam(config.lr)
     obs_dim, act_dim = buffers.obs.shape[-1], buffers.action.shape[-1]
@@ -167,36 +188,38 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
         def one_seed(st, buf, next_act, ks):
             def body(carry, key):
                 params, target, opt = carry
-                sample_key, _ = jax.random.split(key)  # the split keeps the batches of earlier versions
+                sample_key, gap_key = jax.random.split(key)
                 batch, next_action = replay.sample((buf, next_act), sample_key, config.batch_size, size=buf.size)
                 next_q = q(target, batch.next_obs, next_action)
                 y = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
 
                 def loss_fn(p):
                     td = ((q(p, batch.obs, batch.action) - y) ** 2).mean()
-                    return td + config.smoothing * _max_action_gap(q, p, batch.obs, batch.action, config), td
+                    smooth = max_action_gap(q, p, batch.obs, batch.action, gap_key, config)
+                    return td + config.smoothing * smooth, (td, smooth)
 
-                (_, td), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+                (_, (td, smooth)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
                 updates, opt = adam.update(grads, opt, params)
                 params = optax.apply_updates(params, updates)
                 # Relative TD error: the squared TD error over the squared targets. The absolute error grows
                 # while the values rise from 0 to their scale; the relative one measures how well Q_R fits.
-                return (params, optax.incremental_update(params, target, config.tau), opt), (td, td / (y**2).mean())
+                return ((params, optax.incremental_update(params, target, config.tau), opt),
+                        (td, td / (y**2).mean(), smooth))
 
-            st, (tds, relative) = jax.lax.scan(body, st, ks)
-            return st, (tds.mean(), relative.mean())
+            st, (tds, relative, smooth) = jax.lax.scan(body, st, ks)
+            return st, (tds.mean(), relative.mean(), smooth.mean())
 
         return jax.vmap(one_seed)(state, buffer, next_actions, step_keys)
 
-    td_errors, relative_errors = [], []
+    per_chunk_metrics = []
     base = jax.random.key(seed + 1)
     for c in range(chunks):
         step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
-        state, (td, relative) = chunk(state, buffers, next_actions, step_keys)
-        td_errors.append(np.asarray(td))
-        relative_errors.append(np.asarray(relative))
-    # params (S, ...); squared TD error and relative TD error per chunk, (S, chunks) each
-    return state[0], np.stack(td_errors, axis=1), np.stack(relative_errors, axis=1)
+        state, metrics = chunk(state, buffers, next_actions, step_keys)
+        per_chunk_metrics.append([np.asarray(m) for m in metrics])
+    td_errors, relative_errors, smoothness = (np.stack(m, axis=1) for m in zip(*per_chunk_metrics))
+    return FitResult(state[0], td_errors, relative_errors, smoothness)
+
 
 
 def cache_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
@@ -216,9 +239,12 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
         f"{config.fit_steps} TD steps (cached in {path.parent})")
     buffers = collect(policy, config, seed)
-    params, td_errors, relative = fit(policy, buffers, config, seed)
-    info = {"config": asdict(config), "td_error_per_chunk": td_errors.tolist(),
-            "relative_td_error_per_chunk": relative.tolist(), "seed": seed}
+    result = fit(policy, buffers, config, seed)
+    params = result.params
+    info = {"config": asdict(config), "fit_version": FIT_VERSION, "seed": seed,
+            "td_error_per_chunk": result.td_error.tolist(),
+            "relative_td_error_per_chunk": result.relative_td_error.tolist(),
+            "smoothness_per_chunk": result.smoothness.tolist()}
     from orad import fileio
     from orad.faults import kill_point
 

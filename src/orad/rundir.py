@@ -58,15 +58,17 @@ class RunDir:
         except (OSError, ValueError) as err:
             raise RunDirError(f"{path}: unreadable ({err})") from None
 
-    def claim(self, identity: dict) -> bool:
+    def claim(self, identity: dict, upgrade=lambda stored: stored) -> bool:
         """Start or re-enter a run: True if it already has state (resume), False if new.
 
         A directory that holds a different run (other configs or data) is refused rather than overwritten.
+        `upgrade` reads an identity written by an earlier version as today's code names the same run.
         """
         if self.path.exists() and not self.path.is_dir():
             raise RunDirError(f"{self.path}: exists and is not a directory")
         if self.run_file.is_file():
             stored = self.read_json(self.run_file)
+            stored["identity"] = upgrade(stored.get("identity", {}))
             if stored.get("identity") != identity:
                 diffs = _differences(stored.get("identity", {}), identity)
                 raise RunDirError(

@@ -25,7 +25,7 @@ import numpy as np
 from orad import __version__, checkpoint, faults, fileio, jaxsetup, replay
 from orad.algos import Algorithm, get_algorithm
 from orad.data.dataset import Dataset
-from orad.defenses import NO_DEFENSE, Defense, DefenseConfig, make_defense
+from orad.defenses import CONVENTIONS, NO_DEFENSE, Defense, DefenseConfig, make_defense, upgrade_legacy
 from orad.data.registry import load_dataset
 from orad.envs import get_env
 from orad.errors import ConfigError, OradError
@@ -185,7 +185,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
     run = RunDir.at(out)
     defense_config = config.resolved_defense
-    resuming = run.claim(_identity(config, algo_config, env_spec, dataset))
+    resuming = run.claim(_identity(config, algo_config, env_spec, dataset), upgrade=_upgrade_identity)
     if run.finished:
         result = run.read_json(run.result_file)
         log(f"{run.path}: already finished ({result['steps']} steps); nothing to do")
@@ -227,7 +227,7 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
     runs = [RunDir.at(o) for o in outs]
     identities = [_identity(c, algo_config, env_spec, dataset) for c in configs]
     for run, identity in zip(runs, identities):
-        run.claim(identity)
+        run.claim(identity, upgrade=_upgrade_identity)
     todo = [i for i, run in enumerate(runs) if not run.finished]
     if todo:
         digest = hashlib.sha256(json.dumps([identities[i] for i in todo], sort_keys=True).encode()).hexdigest()
@@ -359,10 +359,24 @@ def _identity(config: TrainConfig, algo_config, env_spec, dataset: Dataset) -> d
     return {
         # the learning-curve evaluations do not change the trained numbers: not part of the run's identity
         "train": {**_without(_jsonable(config), "eval_every", "eval_episodes"), "algo_config": _jsonable(algo_config),
-                  "defense": _jsonable(config.resolved_defense)},
+                  "defense": _defense_identity(config.resolved_defense)},
         "env": env_spec.name,
         "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
     }
+
+
+def _defense_identity(defense: DefenseConfig) -> dict:
+    """The defense part of a run's identity; an undefended run has no conventions (they change nothing)."""
+    values = _jsonable(defense)
+    return _without(values, *CONVENTIONS) if defense.kind == "none" else values
+
+
+def _upgrade_identity(stored: dict) -> dict:
+    """A run.json identity as orad <= 0.2 wrote it, read with the defense conventions that version used."""
+    defense = stored.get("train", {}).get("defense")
+    if isinstance(defense, dict) and defense.get("kind", "none") != "none":
+        return {**stored, "train": {**stored["train"], "defense": upgrade_legacy(defense)}}
+    return stored
 
 
 def _without_member(config: TrainConfig, algo_config) -> tuple:

@@ -32,13 +32,34 @@ class Algorithm:
     critic_params: Callable[[Any], Any]  # state -> the parameters `q_value` needs
     q_value: Callable[..., Any]  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks target
     steps_per_update: Callable[[Any], int]  # gradient (critic) steps one `update` call performs
+    # (config, actor_params, normalized_obs) -> (mean, log_std) for Gaussian actors; None for deterministic ones
+    action_distribution: Callable[..., Any] | None = None
+
+    @property
+    def actor_divergence(self) -> str:
+        """What the actor attack maximizes (paper eq. 6, KL(pi(.|s) || pi(.|s~))): the Gaussian KL for a
+        Gaussian actor; for a deterministic one the squared action distance (the KL under a fixed isotropic
+        covariance, the paper's eq. 7 with Sigma = I, and the authors' MSE)."""
+        return "gaussian_kl" if self.action_distribution is not None else "squared_distance"
+
+    def attack_model(self, config, robust_q=None):
+        """The networks' functions the attacks need, for this algorithm with hyperparameters `config`."""
+        from orad.attacks import AttackModel, gaussian_kl
+
+        divergence = None
+        if self.action_distribution is not None:
+            divergence = gaussian_kl(lambda p, obs: self.action_distribution(config, p, obs))
+        return AttackModel(actor=lambda p, obs: self.attack_actor(config, p, obs),
+                           q=lambda p, obs, a: self.q_value(config, p, obs, a), robust_q=robust_q,
+                           action_divergence=divergence)
 
 
 def _register(module, name: str, title: str) -> Algorithm:
     return Algorithm(name=name, title=title, config_cls=module.CONFIG, init=module.init, update=module.update,
                      act=module.act, attack_actor=module.attack_actor, actor_params=module.actor_params,
                      critic_params=module.critic_params, q_value=module.q_value,
-                     steps_per_update=module.steps_per_update)
+                     steps_per_update=module.steps_per_update,
+                     action_distribution=getattr(module, "action_distribution", None))
 
 
 ALGORITHMS: dict[str, Algorithm] = {

@@ -15,7 +15,9 @@ and critics, batch 256, actor, temperature and target updates once every `policy
 From CQL and its re-implementations (official code, CORL, JAX-CORL): alpha_cql 5 with Lagrange off
 (JAX-CORL; CORL uses 10), 10 sampled actions of each kind, temperature 1, target entropy -|A|, tau 0.005,
 gamma 0.99. Not done: the official code's 40k-step behaviour-cloning warm start of the actor. The policy acts
-deterministically at evaluation (tanh of the Gaussian mean); attacks and the actor defense use that action.
+deterministically at evaluation (tanh of the Gaussian mean); the critic attacks and the actor defense use that
+action, and the actor attack maximizes the paper's KL(pi(.|s) || pi(.|s~)) of the Gaussians
+(`action_distribution`).
 """
 
 from __future__ import annotations
@@ -85,9 +87,15 @@ def init(config: CQLConfig, key: jax.Array, obs_dim: int, act_dim: int) -> CQLSt
     )
 
 
+def action_distribution(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(mean, log_std) of the pre-tanh Gaussian pi(.|s), whose std depends on s: what the actor attack's KL
+    compares (tanh is a bijection, so the KL of the squashed distributions is the same)."""
+    return TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params)).apply({"params": actor_params}, obs)
+
+
 def attack_actor(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """The deterministic action tanh(mean(s))."""
-    mean, _ = TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params)).apply({"params": actor_params}, obs)
+    mean, _ = action_distribution(config, actor_params, obs)
     return jnp.tanh(mean)
 
 

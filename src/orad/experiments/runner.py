@@ -45,7 +45,8 @@ def train_config(job: TrainJob, spec: ExperimentSpec):
     return TrainConfig(dataset=job.dataset, algo=job.algo, steps=job.steps, seeds=(job.seed,),
                        checkpoint_every=min(10 * log_every, job.steps), log_every=log_every,
                        eval_every=curve_every, eval_episodes=settings.curve_episodes,
-                       defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam))
+                       defense=DefenseConfig(kind=job.defense, attack=job.training_attack, lam=job.lam,
+                                             **job.conventions))
 
 
 def train_group(jobs: list[TrainJob], spec: ExperimentSpec, store_path: Path) -> None:
@@ -71,7 +72,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     policy = load_policy(out)
     robust = None
     for attack, eps in spec.evaluations:
-        protocol = settings.protocol(attack)
+        protocol = settings.protocol(attack, job.algo)
         if store.has_eval(job.key, attack, eps, protocol):
             continue
         if attack == "robust_critic" and robust is None:
@@ -85,9 +86,22 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
                                                          step_size=settings.step_size_at(eps)))
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
                           evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol)
-    curve = [(row["step"], row["eval_return"], row["eval_normalized"])
-             for row in RunDir.at(out).read_metrics() if "eval_normalized" in row]
-    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve)
+    run = RunDir.at(out)
+    curve = [(row["step"], row["eval_return"], row["eval_normalized"]) for row in run.read_metrics()
+             if "eval_normalized" in row]
+    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve, _dataset_record(run, job))
+
+
+def _dataset_record(run: RunDir, job: TrainJob) -> dict:
+    """What the run trained on, for the store: its run.json's dataset fingerprint, and for a dataset orad
+    builds, the zoo version it was built from."""
+    from orad.data.registry import BUILDERS
+    from orad.zoo import load_manifest
+
+    record = dict(run.read_json(run.run_file)["identity"]["dataset"])
+    if job.dataset in BUILDERS:
+        record["zoo_version"] = load_manifest().get("version", 1)
+    return record
 
 
 def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1) -> None:
@@ -217,8 +231,9 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     added = store.add_jobs(spec.name, list(spec.jobs))
     total = len(spec.jobs)
     # finished runs the spec asks more of (another radius, other PGD settings): open again for those evaluations
-    wanted = [(a, e, spec.evaluation.protocol(a)) for a, e in spec.evaluations]
-    reopened = store.reopen_incomplete([j.key for j in spec.jobs], wanted)
+    algo_of = {j.key: j.algo for j in spec.jobs}
+    reopened = store.reopen_incomplete(
+        list(algo_of), lambda key: [(a, e, spec.evaluation.protocol(a, algo_of[key])) for a, e in spec.evaluations])
     log(f"sweep {spec.name}: {total} runs x {len(spec.evaluations)} evaluations, store {store_path} "
         f"({added} new, {total - added} already there" + (f", {reopened} to evaluate again" if reopened else "") + ")")
     for dataset in dict.fromkeys(j.dataset for j in spec.jobs):

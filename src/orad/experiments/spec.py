@@ -7,6 +7,8 @@
     defenses = ["none", "critic", "actor"]
     training_attacks = ["default"]         # per defended run; "default": critic for the critic defense, actor for the actor one
     lambdas = [1.0]                        # per defended run
+    # optional, for defended runs (defaults: the authors' code's conventions, see orad.defenses):
+    # critic_reduce = "mean"   clean_target = "fixed"   actor_divergence = "auto"
     seeds = [0, 1]
     steps = 2000
     [eval]
@@ -35,10 +37,10 @@ from pathlib import Path
 
 from orad.algos import ALGORITHMS
 from orad.attacks import ATTACKS
-from orad.defenses import DEFAULT_ATTACK, DEFENSES, TRAINING_ATTACKS
+from orad.defenses import CONVENTIONS, DEFAULT_ATTACK, DEFENSES, LEGACY_CONVENTIONS, TRAINING_ATTACKS
 from orad.errors import ConfigError
 
-TRAIN_KEYS = {"algos", "datasets", "defenses", "training_attacks", "lambdas", "seeds", "steps"}
+TRAIN_KEYS = {"algos", "datasets", "defenses", "training_attacks", "lambdas", "seeds", "steps", *CONVENTIONS}
 SCALED_STEP = "eps/steps"  # the paper's 0.01 at eps 0.05 with 5 steps, scaled with the radius
 EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size", "curve_every", "curve_episodes"}
 
@@ -52,21 +54,55 @@ class TrainJob:
     lam: float  # 0 without a defense
     seed: int
     steps: int
+    # The defense conventions (orad.defenses.CONVENTIONS; they mean nothing without a defense). A store row
+    # written by orad <= 0.2 lacks them: `from_stored` reads it with the conventions that version used.
+    critic_reduce: str = CONVENTIONS["critic_reduce"][0]
+    clean_target: str = CONVENTIONS["clean_target"][0]
+    actor_divergence: str = CONVENTIONS["actor_divergence"][0]
+
+    @classmethod
+    def from_stored(cls, config: dict) -> TrainJob:
+        return cls(**{**LEGACY_CONVENTIONS, **config})
 
     @property
     def key(self) -> str:
-        """Stable id of this job: the hash of its settings."""
-        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:16]
+        """Stable id of this job: the hash of its settings. A convention enters the hash only for a defended
+        job and where it differs from what orad <= 0.2 did, so the keys of that version's runs are unchanged."""
+        settings = {k: v for k, v in asdict(self).items()
+                    if not (k in CONVENTIONS and (self.defense == "none" or v == LEGACY_CONVENTIONS[k]))}
+        return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def conventions(self) -> dict[str, str]:
+        """The defense conventions this job trains with (empty without a defense)."""
+        return {} if self.defense == "none" else {k: getattr(self, k) for k in CONVENTIONS}
 
     @property
     def group(self) -> tuple:
         """What jobs share when they can train as one vmapped program: everything but seed and lambda."""
-        return (self.algo, self.dataset, self.defense, self.training_attack, self.steps)
+        return (self.algo, self.dataset, self.defense, self.training_attack, self.steps,
+                tuple(self.conventions.values()))
 
     @property
     def label(self) -> str:
         defense = "" if self.defense == "none" else f"+{self.defense}({self.training_attack},{self.lam:g})"
         return f"{self.algo}{defense}/{self.dataset}/seed{self.seed}"
+
+
+# What an evaluation stored by orad <= 0.2 (whose protocol lacks these fields) was made with: the squared action
+# distance for every actor attack, and a Q_R whose smoothness term was identically zero (see robust_critic.py).
+LEGACY_PROTOCOL = {"actor": {"divergence": "squared_distance"}, "robust_critic": {"q_r": "v0.2-unsmoothed"}}
+
+
+def canonical_protocol(attack: str, protocol: str) -> str:
+    """A stored protocol in today's terms (legacy fields filled in, keys sorted), for comparing two of them."""
+    try:
+        settings = json.loads(protocol) if protocol else {}
+    except ValueError:
+        return protocol
+    if not isinstance(settings, dict):
+        return protocol
+    return json.dumps({**LEGACY_PROTOCOL.get(attack, {}), **settings}, sort_keys=True)
 
 
 @dataclass(frozen=True)
@@ -80,12 +116,24 @@ class EvalSettings:
     def step_size_at(self, eps: float) -> float:
         return self.step_size if self.step_size is not None else eps / self.pgd_steps
 
-    def protocol(self, attack: str) -> str:
-        """How an evaluation under `attack` is made (stored with it: other settings mean evaluating again)."""
+    def protocol(self, attack: str, algo: str | None = None) -> str:
+        """How an evaluation under `attack` is made (stored with it: other settings mean evaluating again).
+        The actor attack names the divergence it maximizes for `algo`; the robust critic attack names the
+        Q_R fit (settings and fit version, robust_critic.RobustCriticConfig.key)."""
         if attack == "clean":
             return json.dumps({"episodes": self.episodes})
-        return json.dumps({"episodes": self.episodes, "pgd_steps": self.pgd_steps,
-                           "step_size": "eps/steps" if self.step_size is None else self.step_size})
+        settings = {"episodes": self.episodes, "pgd_steps": self.pgd_steps,
+                    "step_size": "eps/steps" if self.step_size is None else self.step_size}
+        if attack == "actor" and algo is not None:
+            from orad.algos import get_algorithm
+
+            settings["divergence"] = get_algorithm(algo).actor_divergence
+        if attack == "robust_critic":
+            from orad.robust_critic import RobustCriticConfig
+
+            settings["q_r"] = RobustCriticConfig().key()
+        return json.dumps(settings)
+
     curve_every: int = 0  # gradient steps between the clean evaluations of the learning curve (0: none)
     curve_episodes: int = 5
 
@@ -151,6 +199,12 @@ def _train_jobs(train: dict, where: str) -> list[TrainJob]:
     seeds = _list(train, "seeds", int, where)
     _non_negative(seeds, "seeds", where)
     steps = _positive_int(train, "steps", where)
+    conventions = {}
+    for name, allowed in CONVENTIONS.items():
+        value = train.get(name, allowed[0])
+        if value not in allowed:
+            raise ConfigError(f"{where}: {name} must be {' or '.join(repr(a) for a in allowed)} (got {value!r})")
+        conventions[name] = value
     if steps % 2:
         raise ConfigError(f"{where}: steps must be even (actor and targets update every 2 critic steps; got {steps})")
     jobs = []
@@ -162,8 +216,9 @@ def _train_jobs(train: dict, where: str) -> list[TrainJob]:
                     for lam in lambdas:
                         variants.append((defense, DEFAULT_ATTACK[defense] if attack == "default" else attack, lam))
             for defense, attack, lam in dict.fromkeys(variants):  # "default" may repeat an explicit attack
+                used = conventions if defense != "none" else {}
                 for seed in seeds:
-                    jobs.append(TrainJob(algo, dataset, defense, attack, lam, seed, steps))
+                    jobs.append(TrainJob(algo, dataset, defense, attack, lam, seed, steps, **used))
     return jobs
 
 

@@ -10,7 +10,8 @@ report every minute).
     runs   key (the job's hash) | spec | label | config (JSON) | seed | status pending/running/done/failed |
            attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
            curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one) |
-           heartbeat (last report of the worker running it)
+           heartbeat (last report of the worker running it) |
+           data (JSON: the dataset it trained on: source, transitions, sha256, zoo version when built by orad)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
            wall_clock_s | protocol (JSON: episodes, PGD steps, step size)  -- one row per (run, attack, eps)
 """
@@ -27,14 +28,14 @@ from pathlib import Path
 
 from orad.errors import ConfigError
 from orad.faults import kill_point
-from orad.experiments.spec import TrainJob
+from orad.experiments.spec import TrainJob, canonical_protocol
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
     key TEXT PRIMARY KEY, spec TEXT NOT NULL, label TEXT NOT NULL, config TEXT NOT NULL, seed INTEGER NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
     attempts INTEGER NOT NULL DEFAULT 0, worker TEXT, started REAL, finished REAL,
-    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT, heartbeat REAL
+    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT, heartbeat REAL, data TEXT
 );
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
@@ -79,7 +80,7 @@ class Store:
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.executescript(SCHEMA)
             # stores written by earlier versions: add the columns they lack
-            for table, column, kind in (("runs", "curve", "TEXT"), ("runs", "heartbeat", "REAL"),
+            for table, column, kind in (("runs", "curve", "TEXT"), ("runs", "heartbeat", "REAL"), ("runs", "data", "TEXT"),
                                         ("evals", "protocol", "TEXT NOT NULL DEFAULT ''")):
                 if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
                     self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
@@ -133,7 +134,7 @@ class Store:
                     continue
                 if row["status"] == "running" and _alive(row["worker"], row["seen"]):
                     continue
-                job = TrainJob(**json.loads(row["config"]))
+                job = TrainJob.from_stored(json.loads(row["config"]))
                 if claimed and job.group != claimed[0].group:
                     continue
                 now = time.time()
@@ -151,11 +152,12 @@ class Store:
                        (time.time(), key, worker or this_worker()))
 
     def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str,
-               curve: list[tuple[int, float, float]] | None = None) -> None:
+               curve: list[tuple[int, float, float]] | None = None, data: dict | None = None) -> None:
         with self._transaction() as db:
             db.execute("UPDATE runs SET status='done', finished=?, wall_clock_s=?, updates_per_s=?, run_dir=?, "
-                       "error=NULL, curve=? WHERE key=?",
-                       (time.time(), wall_clock_s, updates_per_s, run_dir, json.dumps(curve or []), key))
+                       "error=NULL, curve=?, data=? WHERE key=?",
+                       (time.time(), wall_clock_s, updates_per_s, run_dir, json.dumps(curve or []),
+                        json.dumps(data) if data else None, key))
 
     def fail(self, key: str, error: str) -> None:
         with self._transaction() as db:
@@ -170,21 +172,28 @@ class Store:
                        (key, attack, eps, episodes, return_mean, sum(normalized) / len(normalized),
                         json.dumps(normalized), wall_clock_s, protocol))
 
-    def reopen_incomplete(self, keys: list[str], wanted: list[tuple[str, float, str]]) -> int:
+    def reopen_incomplete(self, keys: list[str], wanted) -> int:
         """Mark finished runs among `keys` that lack any wanted (attack, eps, protocol) evaluation as pending
-        again (their training is finished, so only the missing evaluations run); returns how many."""
+        again (their training is finished, so only the missing evaluations run); returns how many. `wanted` is
+        one list for every run or a function of the run's key giving its list."""
+        wanted_of = wanted if callable(wanted) else (lambda _key: wanted)
         with self._transaction() as db:
             done = {r[0] for r in db.execute("SELECT key FROM runs WHERE status='done'")}
             have: dict = {}
             for run_key, attack, eps, protocol in db.execute("SELECT run_key, attack, eps, protocol FROM evals"):
-                have.setdefault(run_key, set()).add((attack, eps, protocol))
-            stale = [k for k in keys if k in done and not set(wanted) <= have.get(k, set())]
+                have.setdefault(run_key, set()).add((attack, eps, canonical_protocol(attack, protocol)))
+            stale = [k for k in keys if k in done and not {(a, e, canonical_protocol(a, p)) for a, e, p in
+                                                           wanted_of(k)} <= have.get(k, set())]
             db.executemany("UPDATE runs SET status='pending' WHERE key=?", [(k,) for k in stale])
         return len(stale)
 
     def has_eval(self, key: str, attack: str, eps: float, protocol: str = "") -> bool:
-        return self._db.execute("SELECT 1 FROM evals WHERE run_key=? AND attack=? AND eps=? AND protocol=?",
-                                (key, attack, eps, protocol)).fetchone() is not None
+        """Whether `key` has an evaluation under (attack, eps) made as `protocol` says (legacy protocols are
+        read in today's terms: spec.canonical_protocol)."""
+        rows = self._db.execute("SELECT protocol FROM evals WHERE run_key=? AND attack=? AND eps=?",
+                                (key, attack, eps)).fetchall()
+        wanted = canonical_protocol(attack, protocol)
+        return any(canonical_protocol(attack, row[0]) == wanted for row in rows)
 
     def counts(self) -> dict[str, int]:
         rows = self._db.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall()

@@ -1,0 +1,164 @@
+"""`paper_comparison.md`: a store's numbers against the paper's own (orad.paper), cell by cell, like with like.
+
+Three comparisons, each only where both sides have the same thing:
+  - per dataset: every (method, dataset, evaluation) cell of the paper's appendix (TD3+BC, undefended and
+    with each defense, mean +- std over 5 seeds) against orad's mean over seeds with its 95% bootstrap CI;
+  - over the datasets both have: the paper's mean of its per-dataset means over exactly those datasets
+    against orad's mean over the same datasets (never a different aggregate, such as the paper's 9-task one);
+  - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
+    store has all three walker2d datasets for the algorithm.
+Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
+way, and whether the paper's value lies inside orad's CI. The paper's numbers were made at eps 0.05 with PGD 5
+steps of 0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
+"""
+
+from __future__ import annotations
+
+from orad import paper
+from orad.report import Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
+
+FLAT = 0.02  # a change of less than 2% either way counts as no change
+PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
+
+
+def _change(value: float, clean: float) -> float | None:
+    return value / clean - 1 if clean else None
+
+
+def _percent(change: float | None) -> str:
+    return "-" if change is None else f"{100 * change:+.0f}%"
+
+
+def _direction(paper_change: float | None, orad_change: float | None) -> str:
+    if paper_change is None or orad_change is None:
+        return ""
+    sign = lambda c: 0 if abs(c) < FLAT else (1 if c > 0 else -1)  # noqa: E731
+    p, o = sign(paper_change), sign(orad_change)
+    if p == o:
+        return "same direction" if p else "both unchanged"
+    if o == 0:
+        return "orad unchanged, paper " + ("up" if p > 0 else "down")
+    if p == 0:
+        return "paper unchanged, orad " + ("up" if o > 0 else "down")
+    return "OPPOSITE direction"
+
+
+def _inside(value: float, estimate: dict) -> str:
+    if value < estimate["low"]:
+        return "paper below orad's CI"
+    if value > estimate["high"]:
+        return "paper above orad's CI"
+    return "paper inside orad's CI"
+
+
+def _cell(paper_value: float, paper_clean: float, estimate: dict, orad_clean: dict | None, attack: str) -> dict:
+    paper_change = _change(paper_value, paper_clean) if attack != "clean" else None
+    orad_change = _change(estimate["value"], orad_clean["value"]) if attack != "clean" and orad_clean else None
+    verdict = "; ".join(v for v in (_direction(paper_change, orad_change), _inside(paper_value, estimate)) if v)
+    return {"paper": paper_value, "paper_change": paper_change, "orad": estimate, "orad_change": orad_change,
+            "verdict": verdict}
+
+
+def _method_note(meta: dict) -> str:
+    expected = PAPER_TRAINING_ATTACK.get(meta["defense"])
+    if expected and meta["training_attack"] != expected:
+        return f" (training attack {meta['training_attack']}; the paper's example: {expected})"
+    return ""
+
+
+def compare(data: Collected, reps: int) -> dict:
+    """Every comparable cell, grouped as in the module text; also what could not be compared and why."""
+    out: dict = {"per_dataset": [], "subset": [], "table1": [], "not_compared": []}
+    eps = paper.PAPER_EPS
+    names = {"clean": "clean", **{a: evaluation_name(a, eps) for a in paper.PAPER_ATTACKS}}
+    if not any(n == names["critic"] or n == names["random"] for n, _, _ in data.evaluations):
+        out["not_compared"].append(f"the store has no evaluation at the paper's eps {eps}: no attacked cell compared")
+    appendix = {(r.defense, r.datasets[0]): r for r in paper.appendix_rows()}
+    for method, meta in data.methods.items():
+        cells = data.cells[method]
+        if meta["algo"] == "td3bc":
+            mine = [d for d in data.datasets if d in cells and (meta["defense"], d) in appendix]
+            for dataset in mine:
+                row = appendix[(meta["defense"], dataset)]
+                orad_clean = (_aggregate(cells, "clean", [dataset], reps) or {}).get("mean")
+                for attack, name in names.items():
+                    estimate = _aggregate(cells, name, [dataset], reps)
+                    if estimate:
+                        out["per_dataset"].append({
+                            "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
+                            "source": row.source, "paper_std": row.std[attack],
+                            **_cell(row.values[attack], row.values["clean"], estimate["mean"], orad_clean, attack)})
+            if len(mine) > 1:
+                means = paper.appendix_mean(meta["defense"], mine)
+                orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
+                for attack, name in names.items():
+                    estimate = _aggregate(cells, name, mine, reps)
+                    if estimate and means:
+                        out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
+                                              "evaluation": name,
+                                              **_cell(means[attack], means["clean"], estimate["mean"], orad_clean,
+                                                      attack)})
+        table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
+                      None)
+        if table1 is None:
+            continue
+        missing = [d for d in table1.datasets if d not in cells]
+        if missing:
+            out["not_compared"].append(f"{method} against Table 1: Table 1 is the IQM over {', '.join(table1.datasets)}"
+                                       f"; this store lacks {', '.join(missing)}")
+            continue
+        orad_clean = (_aggregate(cells, "clean", list(table1.datasets), reps) or {}).get("iqm")
+        for attack, name in names.items():
+            estimate = _aggregate(cells, name, list(table1.datasets), reps)
+            if estimate:
+                out["table1"].append({"method": method, "evaluation": name,
+                                      **_cell(table1.values[attack], table1.values["clean"], estimate["iqm"],
+                                              orad_clean, attack)})
+    return out
+
+
+def _orad_text(cell: dict) -> str:
+    e = cell["orad"]
+    return f"{e['value']:.2f} [{e['low']:.2f}, {e['high']:.2f}]"
+
+
+def render(comparison: dict, data: Collected) -> str:
+    caption = protocol_caption(data.protocol)
+    paper_protocol = (f"The paper: D4RL v2 datasets (gym, mujoco-py), {paper.PAPER_STEPS // 1000}k steps, "
+                      f"{paper.PAPER_SEEDS} seeds, eps {paper.PAPER_EPS} with PGD 5 steps of 0.01, lambda searched "
+                      "over {0.1, 0.5, 1, 5, 10} (best reported).")
+    parts = ["# orad against the paper, cell by cell", "",
+             f"orad: {caption}", "", paper_protocol, "",
+             "Verdicts: the direction of the change against clean on both sides (a change under 2% counts as "
+             "none), and whether the paper's value lies inside orad's 95% bootstrap CI. With few seeds the CI "
+             "only reflects the spread of those seeds, and orad's datasets are not D4RL's, so 'outside' is "
+             "expected for clean scores; the direction is the comparison that carries over.", ""]
+    sources = paper.sources()
+    if comparison["per_dataset"]:
+        rows = [[c["method"], c["dataset"], c["evaluation"], f"{c['paper']:.2f} +- {c['paper_std']:.2f}",
+                 _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
+                for c in comparison["per_dataset"]]
+        used = sorted({c["source"] for c in comparison["per_dataset"]})
+        parts.append(_rows_table(
+            ["method", "dataset", "evaluation", "paper mean +- std", "paper vs clean", "orad mean [95% CI]",
+             "orad vs clean", "verdict"], rows, True,
+            "## Per dataset: the paper's appendix (TD3+BC), mean over seeds\n\nSources: "
+            + "; ".join(sources[s]["where"] for s in used) + "."))
+    if comparison["subset"]:
+        rows = [[c["method"], ", ".join(c["datasets"]), c["evaluation"], f"{c['paper']:.2f}",
+                 _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
+                for c in comparison["subset"]]
+        parts.append(_rows_table(
+            ["method", "datasets", "evaluation", "paper mean", "paper vs clean", "orad mean [95% CI]",
+             "orad vs clean", "verdict"], rows, True,
+            "## Over the datasets both have: the mean of all runs (the paper's from its appendix rows of exactly "
+            "these datasets)"))
+    if comparison["table1"]:
+        rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", _percent(c["paper_change"]), _orad_text(c),
+                 _percent(c["orad_change"]), c["verdict"]] for c in comparison["table1"]]
+        parts.append(_rows_table(["method", "evaluation", "paper IQM", "paper vs clean", "orad IQM [95% CI]",
+                                  "orad vs clean", "verdict"], rows, True,
+                                 "## Table 1: IQM over walker2d expert, medium-expert and medium-replay"))
+    if comparison["not_compared"]:
+        parts += ["## Not compared", ""] + [f"- {line}" for line in comparison["not_compared"]] + [""]
+    return "\n".join(parts)
