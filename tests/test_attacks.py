@@ -110,6 +110,14 @@ def test_robust_critic_td_error_falls_during_its_fit(trained_run):
     config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
     buffers = collect(policy, config, seed=0)
     assert buffers.obs.shape == (2, 2000, 11)
+    # SARSA's a': the action of the same slot's next step (rows are time-major: t * slots + slot)
+    has_next = np.asarray(buffers.has_next_action[0], bool)
+    rows = np.nonzero(has_next[:-config.episodes])[0]
+    assert len(rows) > 1500 and not has_next[np.asarray(buffers.done[0]) > 0].any()
+    np.testing.assert_array_equal(np.asarray(buffers.next_action[0])[rows],
+                                  np.asarray(buffers.action[0])[rows + config.episodes])
+    np.testing.assert_allclose(np.asarray(buffers.next_obs[0])[rows], np.asarray(buffers.obs[0])[rows + config.episodes],
+                               atol=1e-5)
     params, td_errors, relative, _ = fit(policy, buffers, config, seed=0)
     assert td_errors.shape == relative.shape == (2, 10)
     assert (relative[:, -1] < 0.2 * relative[:, 0]).all(), relative
@@ -228,3 +236,57 @@ def test_robust_critic_is_fitted_once_then_read_from_the_cache(trained_run):
     assert cache_file(trained_run, other, 0) != cache_file(trained_run, config, 0)  # settings are part of the key
     assert len(info["relative_td_error_per_chunk"][0]) == 10
     assert len(info["smoothness_per_chunk"][0]) == 10
+
+
+def test_actor_attack_maximizes_the_gaussian_kl_when_the_std_depends_on_the_state():
+    """A 1-D Gaussian actor with mean(s) = s_0 and log_std(s) = 5 s_1. Along s~_1 the KL(pi(.|s) || pi(.|s~))
+    is convex, so its maxima lie on the ball's faces: the KL attack climbs from its random start to a face
+    (never below where it started), with |s~_0 - s_0| = eps; the squared-distance (MSE) attack sees only the
+    mean, so it leaves s~_1 at its random start and reaches a smaller KL on every row."""
+    from orad.attacks import gaussian_kl
+
+    distribution = lambda p, s: (s[:, :1], 5.0 * s[:, 1:2])  # noqa: E731  (mean, log_std)
+    kl = gaussian_kl(distribution)
+    obs = jax.random.normal(jax.random.key(0), (64, 2))
+    config = AttackConfig(eps=0.1, steps=10, step_size=0.05)
+    mean_action = lambda p, s: jnp.tanh(s[:, :1])  # noqa: E731
+    with_kl = make_attack("actor", AttackModel(actor=mean_action, q=None, action_divergence=kl), config)
+    with_mse = make_attack("actor", AttackModel(actor=mean_action, q=None), config)
+    params = {"actor": {}}
+    kl_obs, mse_obs = (attack(params, obs, jax.random.key(1)) for attack in (with_kl, with_mse))
+    np.testing.assert_allclose(jnp.abs(kl_obs - obs), 0.1, atol=1e-5)  # a corner of the ball
+    np.testing.assert_allclose(jnp.abs(mse_obs[:, 0] - obs[:, 0]), 0.1, atol=1e-5)
+    assert float((jnp.abs(mse_obs[:, 1] - obs[:, 1]) < 0.09).mean()) > 0.5  # the MSE attack ignores the std
+    reached_kl, reached_mse = kl({}, obs, kl_obs), kl({}, obs, mse_obs)
+    assert bool((reached_kl >= reached_mse - 1e-6).all())
+    assert float(reached_kl.mean()) > 1.5 * float(reached_mse.mean()), (reached_kl.mean(), reached_mse.mean())
+
+
+def test_each_algorithm_attacks_its_actor_with_its_own_divergence():
+    """CQL (a Gaussian actor with state-dependent std) is attacked with the KL, TD3+BC and BCQ's surrogate with
+    the squared action distance; on a freshly initialized CQL actor the KL attack reaches a larger KL than the
+    squared-distance attack, and evaluations record the divergence in their protocol."""
+    from orad.algos import get_algorithm
+    from orad.attacks import gaussian_kl
+    from orad.experiments.spec import EvalSettings
+
+    assert {a: get_algorithm(a).actor_divergence for a in ("td3bc", "cql", "bcq")} == {
+        "td3bc": "squared_distance", "cql": "gaussian_kl", "bcq": "squared_distance"}
+    algo = get_algorithm("cql")
+    config = algo.config_cls(hidden=(32, 32))
+    state = algo.init(config, jax.random.key(0), 11, 3)
+    model = algo.attack_model(config)
+    assert model.action_divergence is not None
+    assert get_algorithm("td3bc").attack_model(get_algorithm("td3bc").config_cls()).action_divergence is None
+    obs = jax.random.normal(jax.random.key(1), (128, 11))
+    attack_config = AttackConfig(eps=0.1, steps=10, step_size=0.02)
+    params = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
+    kl = gaussian_kl(lambda p, s: algo.action_distribution(config, p, s))
+    reached = {}
+    for name, attack_model in (("kl", model), ("mse", model._replace(action_divergence=None))):
+        perturbed = make_attack("actor", attack_model, attack_config)(params, obs, jax.random.key(2))
+        reached[name] = float(kl(params["actor"], obs, perturbed).mean())
+    assert reached["kl"] > 1.2 * reached["mse"], reached
+    settings = EvalSettings(("actor",), (0.05,), 10, 5, None)
+    assert '"divergence": "gaussian_kl"' in settings.protocol("actor", "cql")
+    assert '"divergence": "squared_distance"' in settings.protocol("actor", "td3bc")

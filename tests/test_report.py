@@ -81,7 +81,8 @@ def test_table1_aggregates_every_method_over_the_datasets_all_share_at_the_paper
     for evaluation, (attack, eps) in (("clean", ("clean", 0.0)), ("critic@0.05", ("critic", 0.05))):
         expected = scipy_stats.trim_mean([_score(j, attack, eps) for j in cql], 0.25)
         assert summary["table1"]["methods"]["CQL"][evaluation]["iqm"]["value"] == pytest.approx(expected)
-    assert set(summary["table1"]["methods"]["CQL"]) == {"clean", "random@0.05", "critic@0.05"}  # one radius
+    assert set(summary["table1"]["methods"]["CQL"]) == {"clean", "random@0.05", "critic@0.05",
+                                                        "worst@0.05"}  # one radius
     table = (root / "paper" / "table1.md").read_text()
     clean = summary["table1"]["methods"]["CQL"]["clean"]["iqm"]["value"]
     attacked = summary["table1"]["methods"]["CQL"]["critic@0.05"]["iqm"]["value"]
@@ -134,3 +135,41 @@ def test_a_store_without_finished_runs_or_with_bad_options_is_refused(tmp_path):
     for args in ([str(empty)], [str(tmp_path / "missing.sqlite")], [str(empty), "--reps", "5"]):
         done = run_cli("report", *args, "--out", str(tmp_path / "out"))
         assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_the_worst_case_column_is_each_runs_lowest_score_over_the_attacks(report):
+    root, jobs, _ = report
+    per_task = _summary(root)["per_task"]["TD3+BC"]["walker2d-expert"]
+    undefended = [j for j in jobs.values() if j.algo == "td3bc" and j.defense == "none" and j.dataset == "walker2d-expert"]
+    worst = [min(_score(j, a, 0.1) for a in ("random", "critic")) for j in undefended]
+    assert per_task["worst@0.1"]["mean"] == pytest.approx(np.mean(worst))
+    assert "worst@0.05" in (root / "paper" / "table1.md").read_text()
+
+
+def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
+    """hopper-expert and walker2d-expert are in the paper's appendix: each (method, dataset, evaluation) cell
+    carries the paper's number from orad.paper and orad's mean; the subset row compares with the paper's mean
+    over exactly these datasets; Table 1 (three walker2d datasets) is not compared and says why."""
+    from orad import paper
+
+    root, jobs, _ = report
+    comparison = _summary(root)["paper_comparison"]
+    cells = {(c["method"], c["dataset"], c["evaluation"]): c for c in comparison["per_dataset"]}
+    walker = cells[("TD3+BC", "walker2d-expert", "critic@0.05")]
+    row = next(r for r in paper.appendix_rows() if r.defense == "none" and r.datasets == ("walker2d-expert",))
+    assert walker["paper"] == row.values["critic"] == 67.27
+    scores = [_score(j, "critic", 0.05) for j in jobs.values()
+              if j.algo == "td3bc" and j.defense == "none" and j.dataset == "walker2d-expert"]
+    assert walker["orad"]["value"] == pytest.approx(np.mean(scores))
+    assert walker["orad_change"] == pytest.approx(np.mean(scores) / np.mean(
+        [_score(j, "clean", 0.0) for j in jobs.values()
+         if j.algo == "td3bc" and j.defense == "none" and j.dataset == "walker2d-expert"]) - 1)
+    assert "same direction" in walker["verdict"]
+    subset = [c for c in comparison["subset"] if c["method"] == "TD3+BC"]
+    datasets = ["hopper-expert", "walker2d-expert", "walker2d-medium-replay"]
+    assert subset and subset[0]["datasets"] == datasets
+    assert subset[0]["paper"] == pytest.approx(paper.appendix_mean("none", datasets)["clean"])
+    assert any("Table 1" in line and "walker2d-medium-expert" in line for line in comparison["not_compared"])
+    text = (root / "paper" / "paper_comparison.md").read_text()
+    assert "67.27 +- 8.77" in text and "Protocol: training steps" in text
+    assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import signal
+import sqlite3
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
 from orad.errors import ConfigError
 from orad.experiments import spec
+from orad.experiments.spec import TrainJob
 from orad.experiments.store import Store
 
 SPEC = spec.parse("""
@@ -133,3 +138,43 @@ def test_a_group_claim_takes_mates_that_differ_only_in_seed_and_lambda(tmp_path)
     actor = store.claim_group(width=25)
     assert len(actor) == 15 and {(j.lam, j.seed) for j in actor} == {(l, s) for l in (0.1, 1, 10) for s in range(5)}
     assert store.claim_group(width=25) == [] and store.counts()["running"] == 20
+
+
+def test_a_v0_2_store_reads_back_as_what_it_ran(tmp_path):
+    """The committed quick store (written by orad 0.2): the quick preset finds every run by its key (its
+    defended grid names the conventions 0.2 used); its actor evaluations of TD3+BC and BCQ still count, its
+    CQL actor evaluations (then the squared distance, now the KL) and every robust-critic evaluation (then a
+    Q_R with a smoothness term of 0) do not."""
+    import shutil
+
+    from orad.experiments.spec import canonical_protocol
+
+    path = tmp_path / "results.sqlite"
+    shutil.copy(Path(__file__).resolve().parents[1] / "docs" / "results" / "quick" / "results.sqlite", path)
+    quick = spec.load("quick")
+    with sqlite3.connect(path) as db:
+        rows = db.execute("SELECT key, config FROM runs").fetchall()
+        legacy = {"v0.2" for _, protocol in db.execute("SELECT attack, protocol FROM evals WHERE attack='actor'")
+                  if "divergence" not in protocol}
+    assert legacy == {"v0.2"}  # this store predates the divergence field (or the test checks nothing)
+    assert {j.key for j in quick.jobs} == {key for key, _ in rows}
+    by_key = {j.key: j for j in quick.jobs}
+    for key, config in rows:  # a row without the convention fields reads back as the preset's job
+        assert TrainJob.from_stored(json.loads(config)) == by_key[key]
+    store = Store(path)
+    stale = {(j.algo, a) for j in quick.jobs for a, e in quick.evaluations
+             if not store.has_eval(j.key, a, e, quick.evaluation.protocol(a, j.algo))}
+    assert stale == {("td3bc", "robust_critic"), ("cql", "robust_critic"), ("bcq", "robust_critic"),
+                     ("cql", "actor")}
+    assert canonical_protocol("actor", '{"episodes": 10}') == '{"divergence": "squared_distance", "episodes": 10}'
+
+
+def test_defense_conventions_change_a_jobs_key_only_when_they_change_its_training():
+    base = TrainJob("td3bc", "hopper-expert", "critic", "critic", 1.0, 0, 1000)
+    legacy = TrainJob("td3bc", "hopper-expert", "critic", "critic", 1.0, 0, 1000, critic_reduce="sum",
+                      clean_target="through", actor_divergence="squared_distance")
+    assert base.key != legacy.key  # the authors' conventions are another run than orad 0.2's
+    undefended = TrainJob("td3bc", "hopper-expert", "none", "", 0.0, 0, 1000)
+    assert undefended.key == dataclasses.replace(undefended, critic_reduce="sum", clean_target="through").key
+    assert legacy.conventions == {"critic_reduce": "sum", "clean_target": "through",
+                                  "actor_divergence": "squared_distance"} and undefended.conventions == {}

@@ -122,3 +122,26 @@ def test_runs_differing_in_seed_and_lambda_train_as_one_vmapped_program_with_the
     monkeypatch.setenv("ORAD_NAN_AT_STEP", "20")
     with pytest.raises(DivergenceError, match=r"for member 0 \(seed 0, lambda 1\) by step 20"):
         train_vmapped(members[:2], [tmp_path / "d0", tmp_path / "d1"], tmp_path / "dg", log=lambda _: None)
+
+
+def test_a_run_dir_of_orad_0_2_is_read_with_the_defense_conventions_it_used(tmp_path):
+    """run.json written before the convention fields existed: the same run under 0.2's conventions re-enters
+    it; the authors' conventions (today's defaults) are another run and are refused, never silently mixed."""
+    from orad import fileio
+    from orad.defenses import CONVENTIONS, DefenseConfig
+    from orad.errors import RunDirError
+    from orad.rundir import RunDir
+    from orad.training import _defense_identity, _upgrade_identity
+
+    legacy = DefenseConfig(kind="critic", critic_reduce="sum", clean_target="through",
+                           actor_divergence="squared_distance")
+    written_by_0_2 = {k: v for k, v in _defense_identity(legacy).items() if k not in CONVENTIONS}
+    run = RunDir.at(tmp_path / "run")
+    run.path.mkdir()
+    fileio.write_json(run.run_file, {"identity": {"train": {"defense": written_by_0_2}, "env": "hopper"}})
+    assert run.claim({"train": {"defense": _defense_identity(legacy)}, "env": "hopper"}, upgrade=_upgrade_identity)
+    with pytest.raises(RunDirError, match="holds a different run"):
+        run.claim({"train": {"defense": _defense_identity(DefenseConfig(kind="critic"))}, "env": "hopper"},
+                  upgrade=_upgrade_identity)
+    # undefended runs have no conventions in their identity at all
+    assert set(_defense_identity(DefenseConfig())) & set(CONVENTIONS) == set()

@@ -215,7 +215,7 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
     def provenance(dataset: str) -> str:
         records = {json.dumps(c["data"], sort_keys=True) for c in configs if c["dataset"] == dataset and c["data"]}
         if not records:
-            return "not recorded (a store written by orad <= 0.2)"
+            return "not recorded in the store (orad <= 0.2 did not record it)"
         parts = []
         for record in map(json.loads, sorted(records)):
             origin = (f"built from orad zoo v{record['zoo_version']} (D4RL protocol on gymnasium v5)"
@@ -224,7 +224,8 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
         return "; ".join(parts)
 
     return {
-        "training_steps": {k: sorted(v) for k, v in steps.items()},
+        "training_steps": {k: sorted(steps[k]) for k in sorted(steps, key=lambda t: (
+            list(TITLES.values()).index(t) if t in TITLES.values() else len(TITLES), t))},
         "seeds": sorted({c["seed"] for c in configs}),
         "episodes": sorted({r["episodes"] for r in evals}),
         "eps": sorted({r["eps"] for r in evals if r["attack"] != "clean"}),

@@ -2,11 +2,14 @@
 
 The attacker examines the policy in the test environment with a small budget (paper: 10k transitions; the
 authors' code: 100k with Gaussian exploration noise 0.1 and 150k TD steps), then fits, SARSA-style,
-    L_R = E[(r + gamma (1 - done) Q'_R(s', pi(s')) - Q_R(s, a))^2]
-        + lambda E[max_{a^ in B(a, eps_a)} (Q_R(s, a^) - Q_R(s, a))^2]
-with a target network (Polyak tau) and the inner max by PGD on the action (inside the action bound). The
-next action is the deployed policy's own pi(s'), so Q_R estimates the value of the policy under attack.
-Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit them.
+    L_R = E[(r + gamma (1 - done) min_j Q'_Rj(s', a') - Q_Ri(s, a))^2]
+        + lambda E[max_{a^ in B(a, eps_a)} (Q_Ri(s, a^) - Q_Ri(s, a))^2]
+averaged over twin critics i, with target networks (Polyak tau) and the inner max by PGD on the action
+(inside the action bound). As in the authors' code, a' is the buffer's next action (SARSA: what the examined
+policy did next) and the target is the twin minimum; the attack minimizes the first critic (as the critic
+attack does). `next_action="policy"` uses pi(s') instead, `critics=1` a single critic (orad <= 0.2 did both).
+Where the buffer has no next action (an episode cut by the time limit or by the end of the budget) pi(s') is
+used. Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit.
 
 The inner PGD starts at a uniform random point of B(a, eps_a), not at a: at a^ = a the gradient of
 (Q_R(s, a^) - Q_R(s, a))^2 is exactly 0, sign(0) = 0, and sign-PGD would never move (orad <= 0.2 did that, so
@@ -26,6 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import struct
 
 from orad import checkpoint, replay
 from orad.envs import make_env
@@ -35,7 +39,8 @@ from orad.options import option
 from orad.policy import Policy
 
 # Changes whenever the same settings would fit a different Q_R (2: the inner max starts at a random point of the
-# action ball). Part of the cache key and of the evaluation protocol stored with robust-critic results.
+# action ball; twin critics and the buffer's next action became settings). Part of the cache key and of the
+# evaluation protocol stored with robust-critic results.
 FIT_VERSION = 2
 
 
@@ -54,9 +59,14 @@ class RobustCriticConfig:
     action_eps: float = option(0.05, "radius of B(a, eps_a) in action units")
     action_steps: int = option(5, "PGD steps of the inner max over actions")
     hidden: tuple[int, ...] = option((256, 256), "hidden widths of Q_R")
+    critics: int = option(2, "critics of Q_R: 2 (twins, target the minimum; the authors' code) or 1")
+    next_action: str = option("buffer", "SARSA's a' in the target: buffer (what the examined policy did next; the "
+                                        "authors' code) or policy (pi(s'))")
 
     def validate(self, max_episode_steps: int) -> RobustCriticConfig:
-        for name in ("transitions", "episodes", "fit_steps", "batch_size"):
+        if self.next_action not in ("buffer", "policy"):
+            raise ConfigError(f"robust critic: next_action must be buffer or policy (got {self.next_action!r})")
+        for name in ("transitions", "episodes", "fit_steps", "batch_size", "critics"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"robust critic: {name} must be positive (got {getattr(self, name)})")
         if self.transitions > self.episodes * max_episode_steps:
@@ -73,18 +83,38 @@ class RobustCriticConfig:
 
 
 def _q_net(config: RobustCriticConfig) -> CriticEnsemble:
-    return CriticEnsemble(config.hidden, num=1)
+    return CriticEnsemble(config.hidden, num=config.critics)
+
+
+def _q_all(config: RobustCriticConfig):
+    """Every critic of Q_R: (params, obs, action) -> (critics, B)."""
+    return lambda params, obs, action: _q_net(config).apply({"params": params}, obs, action)
 
 
 def robust_q(config: RobustCriticConfig):
-    """Q_R(params, obs, action) -> (B,), as the attacks call it."""
-    def q(params, obs, action):
-        return _q_net(config).apply({"params": params}, obs, action)[0]
-
-    return q
+    """Q_R(params, obs, action) -> (B,), as the attacks call it: the first critic."""
+    q_all = _q_all(config)
+    return lambda params, obs, action: q_all(params, obs, action)[0]
 
 
-def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> replay.Transition:
+class Examination(struct.PyTreeNode):
+    """The examination buffer R of every seed (leading axis = seeds, then N transitions), normalized as the
+    policy sees it, with SARSA's next action: the action taken at the next step of the same episode."""
+
+    obs: jnp.ndarray
+    action: jnp.ndarray
+    reward: jnp.ndarray
+    next_obs: jnp.ndarray
+    done: jnp.ndarray
+    next_action: jnp.ndarray  # meaningful where has_next_action
+    has_next_action: jnp.ndarray  # 0.0 where the episode ended at this step or the budget ran out
+
+    @property
+    def size(self) -> int:
+        return self.reward.shape[-1]
+
+
+def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> Examination:
     """`transitions` examination transitions per seed (normalized as the policy sees them); leading axis = seeds.
 
     Each seed's policy runs `episodes` environments back to back with Gaussian action noise; all seeds step
@@ -97,19 +127,21 @@ def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> replay.Tra
     obs = np.stack([[env.reset(seed=seed * 10_000 + e)[0] for e, env in enumerate(row)] for row in envs])
     obs = obs.astype(np.float32)
     resets = 0
-    rows = {k: [] for k in ("obs", "action", "reward", "next_obs", "done")}
+    rows = {k: [] for k in ("obs", "action", "reward", "next_obs", "done", "continues")}
     for _ in range(per_slot):
         action = policy.act_all_seeds(obs)
         action = np.clip(action + config.exploration_noise * rng.standard_normal(action.shape), -1.0, 1.0)
         step_rows = {"obs": obs.copy(), "action": action.astype(np.float32),
                      "reward": np.zeros((n_seeds, slots), np.float32), "next_obs": np.zeros_like(obs),
-                     "done": np.zeros((n_seeds, slots), np.float32)}
+                     "done": np.zeros((n_seeds, slots), np.float32),
+                     "continues": np.ones((n_seeds, slots), np.float32)}
         for s in range(n_seeds):
             for e in range(slots):
                 o, r, terminated, truncated, _ = envs[s][e].step(action[s, e])
                 step_rows["next_obs"][s, e], step_rows["reward"][s, e] = o, r
                 step_rows["done"][s, e] = float(terminated)
                 if terminated or truncated:
+                    step_rows["continues"][s, e] = 0.0
                     resets += 1
                     o, _ = envs[s][e].reset(seed=seed * 10_000 + slots + resets)
                 obs[s, e] = o
@@ -119,16 +151,22 @@ def collect(policy: Policy, config: RobustCriticConfig, seed: int) -> replay.Tra
         for env in row:
             env.close()
 
+    # SARSA's a' of step t is the action of step t + 1 in the same slot, if the episode went on
+    rows["next_action"] = rows["action"][1:] + [np.zeros_like(rows["action"][0])]
+    rows["has_next_action"] = rows["continues"][:-1] + [np.zeros_like(rows["continues"][0])]
+
     def per_seed(key):  # (T, S, E, ...) -> (S, T * E, ...)[:, :transitions]
         array = np.stack(rows[key], axis=1)
         return array.reshape(n_seeds, -1, *array.shape[3:])[:, : config.transitions]
 
-    return replay.Transition(
+    return Examination(
         obs=jnp.asarray(policy.normalize(per_seed("obs"))),
         action=jnp.asarray(per_seed("action")),
         reward=jnp.asarray(per_seed("reward")),
         next_obs=jnp.asarray(policy.normalize(per_seed("next_obs"))),
         done=jnp.asarray(per_seed("done")),
+        next_action=jnp.asarray(per_seed("next_action")),
+        has_next_action=jnp.asarray(per_seed("has_next_action")),
     )
 
 
@@ -155,10 +193,10 @@ class FitResult(NamedTuple):
     smoothness: np.ndarray  # (S, chunks) the action-smoothness term max_a^ (Q_R(s,a^) - Q_R(s,a))^2
 
 
-def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, seed: int, chunks: int = 10):
+def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10):
     """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
     squared TD error, the relative TD error and the smoothness term, each (S, chunks))."""
-    q = robust_q(config)
+    q = _q_all(config)
     adam = optax.adam(config.lr)
     obs_dim, act_dim = buffers.obs.shape[-1], buffers.action.shape[-1]
 
@@ -182,6 +220,9 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
     next_actions = jnp.stack([policy_actions(jax.tree.map(lambda x: x[s], policy.actor_params), buffers.next_obs[s],
                                              jax.random.fold_in(jax.random.key(seed + 2), s))
                               for s in range(n_seeds)])
+    if config.next_action == "buffer":  # SARSA: what the examined policy did next, where the buffer has it
+        next_actions = jnp.where(buffers.has_next_action[..., None] > 0, buffers.next_action, next_actions)
+    buffers = replay.Transition(buffers.obs, buffers.action, buffers.reward, buffers.next_obs, buffers.done)
 
     @jax.jit
     def chunk(state, buffer, next_actions, step_keys):
@@ -190,11 +231,11 @@ def fit(policy: Policy, buffers: replay.Transition, config: RobustCriticConfig, 
                 params, target, opt = carry
                 sample_key, gap_key = jax.random.split(key)
                 batch, next_action = replay.sample((buf, next_act), sample_key, config.batch_size, size=buf.size)
-                next_q = q(target, batch.next_obs, next_action)
+                next_q = q(target, batch.next_obs, next_action).min(axis=0)
                 y = jax.lax.stop_gradient(batch.reward + config.discount * (1.0 - batch.done) * next_q)
 
                 def loss_fn(p):
-                    td = ((q(p, batch.obs, batch.action) - y) ** 2).mean()
+                    td = ((q(p, batch.obs, batch.action) - y) ** 2).mean()  # over critics and batch
                     smooth = max_action_gap(q, p, batch.obs, batch.action, gap_key, config)
                     return td + config.smoothing * smooth, (td, smooth)
 

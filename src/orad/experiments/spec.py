@@ -62,7 +62,8 @@ class TrainJob:
 
     @classmethod
     def from_stored(cls, config: dict) -> TrainJob:
-        return cls(**{**LEGACY_CONVENTIONS, **config})
+        """The job of a store row's config (a defended job stored without conventions ran orad 0.2's)."""
+        return cls(**({**LEGACY_CONVENTIONS, **config} if config.get("defense", "none") != "none" else config))
 
     @property
     def key(self) -> str:
