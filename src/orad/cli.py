@@ -643,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     rc = attack.add_argument_group("robust critic (Q_R) options")
     for field in dataclasses.fields(RobustCriticConfig):
         kind = field_types(RobustCriticConfig)[field.name]
-        if kind in (int, float):
+        if kind in (int, float, str):
             rc.add_argument(f"--rc-{field.name.replace('_', '-')}", dest=f"rc_{field.name}", type=kind, default=None,
                             help=f"{field.metadata['help']} (default: {field.default})")
     attack.add_argument("--json", action="store_true", help="print machine-readable JSON")
