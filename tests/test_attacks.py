@@ -186,7 +186,15 @@ def test_attack_cli_table_json_and_bad_input(trained_run, capsys):
     assert keys == [("clean", 0.0), ("random", 0.05), ("actor", 0.05), ("random", 0.1), ("actor", 0.1)]
     for r in report["results"]:
         assert r["max_perturbation"] <= r["eps"] + 1e-5
+    assert {r.get("divergence") for r in report["results"] if r["attack"] == "actor"} == {"squared_distance"}
+    robust = ["attack", str(trained_run), "--attacks", "robust_critic", "--eps", "0.05", "--episodes", "1",
+              "--rc-transitions", "400", "--rc-episodes", "2", "--rc-fit-steps", "200", "--json", "--quiet"]
+    assert cli.main(robust) == 0
+    fit_report = json.loads(capsys.readouterr().out)["robust_critic_fit"]
+    assert [row["seed"] for row in fit_report["per_seed"]] == [0, 1] and fit_report["fit_version"] == 2
+    assert all(row["smoothness_last"] > 0 and row["td_error_last"] > 0 for row in fit_report["per_seed"])
     bad = [
+        (["--attacks", "robust_critic", "--rc-next-action", "greedy"], "next_action must be buffer or policy"),
         (["--attacks", "critic,fgsm"], "unknown attack(s) fgsm; valid: clean, random"),
         (["--eps", "-0.1"], "--eps must be a non-negative number (got -0.1)"),
         (["--steps", "-2"], "--steps must be a non-negative integer (got -2)"),

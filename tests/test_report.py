@@ -173,3 +173,18 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     text = (root / "paper" / "paper_comparison.md").read_text()
     assert "67.27 +- 8.77" in text and "Protocol: training steps" in text
     assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()
+
+
+def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):
+    """`orad report` on docs/results/quick/results.sqlite (a real store): paper_comparison.md with the
+    paper's per-dataset rows for the walker2d and hopper datasets it has, and the worst-case column."""
+    from pathlib import Path
+
+    store = Path(__file__).resolve().parents[1] / "docs" / "results" / "quick" / "results.sqlite"
+    done = run_cli("report", str(store), "--out", str(tmp_path / "quick"), "--reps", "200")
+    assert done.returncode == 0, done.stderr
+    text = (tmp_path / "quick" / "paper_comparison.md").read_text()
+    assert "| TD3+BC | walker2d-expert | critic@0.05 | 67.27 +- 8.77 | -36% |" in text
+    assert "Table 1 is the IQM over walker2d-expert, walker2d-medium-expert, walker2d-medium-replay" in text
+    assert "worst@0.05" in (tmp_path / "quick" / "table1.md").read_text()
+    assert "twin sum, clean side trained" in (tmp_path / "quick" / "table1.md").read_text()
