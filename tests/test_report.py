@@ -180,9 +180,15 @@ def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_pat
     paper's per-dataset rows for the walker2d and hopper datasets it has, and the worst-case column."""
     from pathlib import Path
 
-    store = Path(__file__).resolve().parents[1] / "docs" / "results" / "quick" / "results.sqlite"
+    import hashlib
+    import shutil
+
+    store = tmp_path / "results.sqlite"
+    shutil.copy(Path(__file__).resolve().parents[1] / "docs" / "results" / "quick" / "results.sqlite", store)
+    before = hashlib.sha256(store.read_bytes()).hexdigest()
     done = run_cli("report", str(store), "--out", str(tmp_path / "quick"), "--reps", "200")
     assert done.returncode == 0, done.stderr
+    assert hashlib.sha256(store.read_bytes()).hexdigest() == before  # a report never changes its store
     text = (tmp_path / "quick" / "paper_comparison.md").read_text()
     assert "| TD3+BC | walker2d-expert | critic@0.05 | 67.27 +- 8.77 | -36% |" in text
     assert "Table 1 is the IQM over walker2d-expert, walker2d-medium-expert, walker2d-medium-replay" in text

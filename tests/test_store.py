@@ -141,7 +141,7 @@ def test_a_group_claim_takes_mates_that_differ_only_in_seed_and_lambda(tmp_path)
 
 
 def test_a_v0_2_store_reads_back_as_what_it_ran(tmp_path):
-    """The committed quick store (written by orad 0.2): the quick preset finds every run by its key (its
+    """The quick store as orad 0.2 committed it (tests/data/quick-v0.2.sqlite): the quick preset finds every run by its key (its
     defended grid names the conventions 0.2 used); its actor evaluations of TD3+BC and BCQ still count, its
     CQL actor evaluations (then the squared distance, now the KL) and every robust-critic evaluation (then a
     Q_R with a smoothness term of 0) do not."""
@@ -150,7 +150,7 @@ def test_a_v0_2_store_reads_back_as_what_it_ran(tmp_path):
     from orad.experiments.spec import canonical_protocol
 
     path = tmp_path / "results.sqlite"
-    shutil.copy(Path(__file__).resolve().parents[1] / "docs" / "results" / "quick" / "results.sqlite", path)
+    shutil.copy(Path(__file__).resolve().parent / "data" / "quick-v0.2.sqlite", path)  # as 0.2 committed it
     quick = spec.load("quick")
     with sqlite3.connect(path) as db:
         rows = db.execute("SELECT key, config FROM runs").fetchall()

@@ -126,7 +126,7 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         raise ConfigError(f"unknown lambda selection {select!r}; valid: paper, first-seed")
     if not Path(store_path).is_file():
         raise ConfigError(f"{store_path}: no such results store")
-    store = Store(store_path)
+    store = Store(store_path, read_only=True)  # a report never changes the store it reads
     runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
     evals = store.evals()
     store.close()

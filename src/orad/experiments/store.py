@@ -71,8 +71,18 @@ def _alive(worker: str | None, last_seen: float | None) -> bool:
 
 
 class Store:
-    def __init__(self, path: str | os.PathLike):
+    def __init__(self, path: str | os.PathLike, read_only: bool = False):
+        """Open (or create) the store at `path`. `read_only` opens an existing store for reading only: the file
+        is never changed (no schema upgrade), as a report of a committed store must leave it as it was."""
         self.path = Path(path)
+        if read_only:
+            try:
+                self._db = sqlite3.connect(f"file:{self.path.resolve()}?mode=ro", uri=True, timeout=60)
+                self._db.execute("SELECT 1 FROM runs LIMIT 1")
+            except (sqlite3.DatabaseError, OSError) as err:
+                raise ConfigError(f"{self.path}: not a usable results store ({err})") from None
+            self._db.row_factory = sqlite3.Row
+            return
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(self.path, timeout=60, isolation_level=None)
