@@ -115,6 +115,11 @@ class Collected:
         return PAPER_EPS if any(abs(e - PAPER_EPS) < 1e-12 for e in radii) else radii[0]
 
     @property
+    def attacked_evaluations(self) -> list[str]:
+        """The table eps's attacks, each once (not worst@eps, which is made of them)."""
+        return [n for n in self.table_evaluations if n != "clean" and not n.startswith(WORST + "@")]
+
+    @property
     def table_evaluations(self) -> list[str]:
         eps = self.table_eps
         return [n for n, a, e in self.evaluations if a == "clean" or abs(e - eps) < 1e-12]
@@ -371,7 +376,7 @@ def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
     """P(defended > undefended) per defended method, on the datasets both have: clean, and under attack
     (every attack at the table eps as a task of its own)."""
     results = {}
-    attacked = [n for n in data.table_evaluations if n != "clean"]
+    attacked = data.attacked_evaluations
     for m in methods:
         base = m.split(" + ")[0]
         if m == base or base not in data.cells:

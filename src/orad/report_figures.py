@@ -93,7 +93,7 @@ def profiles(data, methods: list[str], path: Path, reps: int, note: str = "") ->
     """Performance profiles over all datasets: clean, and attacked (each attack at the table eps a task)."""
     from orad.report import score_matrix
 
-    attacked = [n for n in data.table_evaluations if n != "clean"]
+    attacked = data.attacked_evaluations
     panels = {"clean": ["clean"], "attacked": attacked}
     matrices: dict = {}
     for panel, names in panels.items():
