@@ -8,7 +8,7 @@ The Python API mirrors the CLI:
     scores = orad.evaluate(policy, episodes=10)     # raw and D4RL-normalized returns
 """
 
-__version__ = "0.1.0"
+__version__ = "0.3.0"
 
 _EXPORTS = {
     "TrainConfig": "orad.training",
