@@ -102,13 +102,21 @@ def test_on_a_trained_run_critic_and_actor_attacks_beat_random(trained_run, smal
     assert moved["actor"] > moved["random"], moved
 
 
-@pytest.mark.slow
-def test_robust_critic_td_error_falls_during_its_fit(trained_run):
+@pytest.fixture(scope="module")
+def examined(trained_run):
+    """The trained run's policy examined for 2000 transitions per seed, and Q_R fitted on that buffer with the
+    default smoothness weight (shared: collecting and fitting are the slow parts)."""
     policy = orad.load_policy(trained_run)
-    # The relative TD error (squared TD error / squared target) is the fit's measure: the absolute one first
-    # grows while the values rise from 0 to their scale (~100 here with gamma 0.99).
     config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
     buffers = collect(policy, config, seed=0)
+    return policy, config, buffers, fit(policy, buffers, config, seed=0)
+
+
+@pytest.mark.slow
+def test_robust_critic_td_error_falls_during_its_fit(examined):
+    # The relative TD error (squared TD error / squared target) is the fit's measure: the absolute one first
+    # grows while the values rise from 0 to their scale (~100 here with gamma 0.99).
+    policy, config, buffers, fitted = examined
     assert buffers.obs.shape == (2, 2000, 11)
     # SARSA's a': the action of the same slot's next step (rows are time-major: t * slots + slot)
     has_next = np.asarray(buffers.has_next_action[0], bool)
@@ -118,7 +126,7 @@ def test_robust_critic_td_error_falls_during_its_fit(trained_run):
                                   np.asarray(buffers.action[0])[rows + config.episodes])
     np.testing.assert_allclose(np.asarray(buffers.next_obs[0])[rows], np.asarray(buffers.obs[0])[rows + config.episodes],
                                atol=1e-5)
-    params, td_errors, relative, _ = fit(policy, buffers, config, seed=0)
+    params, td_errors, relative, _ = fitted
     assert td_errors.shape == relative.shape == (2, 10)
     assert (relative[:, -1] < 0.2 * relative[:, 0]).all(), relative
     q = robust_q(config)(jax.tree.map(lambda p: p[0], params), buffers.obs[0][:5], buffers.action[0][:5])
@@ -141,14 +149,11 @@ def _worst_action_gap(q, params, obs, action, eps: float, key, starts: int = 16,
 
 
 @pytest.mark.slow
-def test_robust_critic_smoothness_term_is_active_and_smooths_q_r(trained_run):
+def test_robust_critic_smoothness_term_is_active_and_smooths_q_r(examined):
     """The action-smoothness term of L_R is > 0 while fitting, and Q_R fitted with it has a smaller worst
     action gap than Q_R fitted on the same buffer without it (orad <= 0.2 started the inner max at a^ = a,
     where the gradient is 0: the term was identically 0 and both fits were the same)."""
-    policy = orad.load_policy(trained_run)
-    config = RobustCriticConfig(transitions=2000, episodes=4, fit_steps=1500)
-    buffers = collect(policy, config, seed=0)
-    smoothed = fit(policy, buffers, config, seed=0)
+    policy, config, buffers, smoothed = examined
     plain = fit(policy, buffers, dataclasses.replace(config, smoothing=0.0), seed=0)
     assert (smoothed.smoothness > 0).all(), smoothed.smoothness
     q = robust_q(config)
