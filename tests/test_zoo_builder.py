@@ -221,3 +221,23 @@ def test_replay_buffer_device_mirror_matches_the_host_ring_through_wraparound():
         for key, host in buffer.arrays.items():
             np.testing.assert_array_equal(np.asarray(getattr(device, key)), host, err_msg=f"{key} after {added}")
     assert buffer.size == 10
+
+
+def test_medium_is_the_d4rl_level_closest_to_d4rl_replay_size_and_a_miss_is_recorded():
+    """Hopper: D4RL's medium data sit at ~44 normalized (raw ~1412), +- 8 points. Snapshots in the band are
+    scored closest-to-402k first; the first whose full score stays in the band is kept; when no full score
+    is in the band the closest is kept and recorded as missed."""
+    from orad.scores import normalized_score
+    from orad.envs import get_env
+    from orad.zoo.export import choose_medium
+
+    raw = lambda level: -20.272305 + level / 100 * (3234.3 + 20.272305)  # noqa: E731  (D4RL's hopper references)
+    snapshots = [{"step": 100_000, "return_mean": raw(45)}, {"step": 300_000, "return_mean": raw(43)},
+                 {"step": 390_000, "return_mean": raw(50)}, {"step": 600_000, "return_mean": raw(80)}]
+    full = {100_000: raw(44), 300_000: raw(47), 390_000: raw(55)}  # the 390k snapshot falls out on 100 episodes
+    chosen, score, record = choose_medium(snapshots, "hopper", lambda s: {"return_mean": full[s["step"]]})
+    assert chosen["step"] == 300_000 and record["in_band"]
+    assert record["found_normalized"] == pytest.approx(float(normalized_score(get_env("hopper"), raw(47))))
+    assert [c["step"] for c in record["candidates"]] == [390_000, 300_000, 100_000]
+    _, _, missed = choose_medium(snapshots, "hopper", lambda s: {"return_mean": raw(70)})
+    assert not missed["in_band"] and missed["target_normalized"] == 44.0

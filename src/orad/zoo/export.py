@@ -5,10 +5,13 @@ Choices, made here once and recorded in the manifest:
   between neighbours), so of the snapshots in the last 20% of the run the three with the highest (5-episode)
   snapshot return are scored on the full episode count and the best is kept (its reported score is that
   100-episode mean, so it is optimistic by at most the noise of picking the best of three).
-- medium: D4RL stops at about one third of the expert's return. Among the snapshots whose (5-episode) return
-  is within 25% of expert/3, the one whose step is closest to D4RL's medium-replay size (hopper 402k,
-  halfcheetah 202k, walker2d 302k) is taken, so that medium-replay has a D4RL-like size; if none is in the
-  band, the snapshot with the closest return.
+- medium: the level of D4RL's medium data (D4RL-normalized: hopper ~44, halfcheetah ~41, walker2d ~62, i.e.
+  40-60% of the expert's return, not a strict third). Among the snapshots whose (5-episode) return lies within
+  8 normalized points of it, the three whose steps are closest to D4RL's medium-replay size (hopper 402k,
+  halfcheetah 202k, walker2d 302k) are scored on the full episode count, closest first, and the first whose
+  full score is in the band is kept, so that medium-replay has a D4RL-like size; if none is, the scored
+  candidate (or, with none in the band, the snapshot) closest to the target, recorded as missed. The manifest
+  records the target, the band and what was found.
 - random: the SAC actor at initialisation (step 0), recomputed from the run's seed.
 - medium-replay path: uniform random actions for the warm-up steps, then for each segment [s_k, s_k+1) between
   consecutive snapshots before the medium one, the snapshot taken at s_k (the initial actor for s_0 = 0).
@@ -46,12 +49,31 @@ def _read_jsonl(path: Path) -> list[dict]:
     return rows
 
 
-def choose_medium(snapshots: list[dict], expert_return: float, env: str) -> dict:
-    target = expert_return / 3.0
-    band = [s for s in snapshots if abs(s["return_mean"] - target) <= 0.25 * abs(target)]
-    if band:
-        return min(band, key=lambda s: abs(s["step"] - D4RL_REPLAY_SIZES[env]))
-    return min(snapshots, key=lambda s: abs(s["return_mean"] - target))
+D4RL_MEDIUM_LEVELS = {"hopper": 44.0, "halfcheetah": 41.0, "walker2d": 62.0}  # D4RL's medium data, normalized
+MEDIUM_BAND = 8.0  # normalized points either side
+MEDIUM_RULE = ("snapshot whose 100-episode return is within 8 D4RL-normalized points of D4RL's medium data, "
+               "of the 3 in-band (5-episode) snapshots closest to D4RL's medium-replay size")
+
+
+def choose_medium(snapshots: list[dict], env: str, score, candidates: int = 3) -> tuple[dict, dict, dict]:
+    """(snapshot, its full score, the rule's record) for the medium policy (see the module text); `score`
+    maps a snapshot to {"return_mean", ...} on the full episode count."""
+    from orad.scores import normalized_score
+
+    spec = get_env(env)
+    target = D4RL_MEDIUM_LEVELS[env]
+    level = lambda ret: float(normalized_score(spec, ret))  # noqa: E731
+    band = [s for s in snapshots if abs(level(s["return_mean"]) - target) <= MEDIUM_BAND]
+    ordered = sorted(band, key=lambda s: abs(s["step"] - D4RL_REPLAY_SIZES[env]))[:candidates]
+    if not ordered:
+        ordered = [min(snapshots, key=lambda s: abs(level(s["return_mean"]) - target))]
+    scored = [(s, score(s)) for s in ordered]
+    in_band = [(s, r) for s, r in scored if abs(level(r["return_mean"]) - target) <= MEDIUM_BAND]
+    chosen, result = in_band[0] if in_band else min(scored, key=lambda p: abs(level(p[1]["return_mean"]) - target))
+    record = {"target_normalized": target, "band": MEDIUM_BAND, "found_normalized": level(result["return_mean"]),
+              "in_band": bool(in_band), "step": chosen["step"], "d4rl_replay_size": D4RL_REPLAY_SIZES[env],
+              "candidates": [{"step": s["step"], "normalized": level(r["return_mean"])} for s, r in scored]}
+    return chosen, result, record
 
 
 def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
@@ -93,14 +115,16 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         scored.append((score(load(candidate["step"])), candidate))
     expert_score, expert = max(scored, key=lambda pair: pair[0]["return_mean"])
     expert_params = load(expert["step"])
-    medium = choose_medium([s for s in snapshots if s["step"] < expert["step"]], expert_score["return_mean"], env)
+    medium, medium_score, medium_record = choose_medium(
+        [s for s in snapshots if s["step"] < expert["step"]], env, lambda s: score(load(s["step"])))
     random_params = snapshot_params(sac.init(sac_config, jax.random.key(config["seed"]), spec.obs_dim,
                                              spec.act_dim).actor)
-    log(f"{env}: medium = step {medium['step']}; scoring medium and random")
+    log(f"{env}: medium = step {medium['step']} (D4RL-normalized {medium_record['found_normalized']:.1f}, target "
+        f"{medium_record['target_normalized']:g} +- {MEDIUM_BAND:g}{'' if medium_record['in_band'] else ': MISSED'}); "
+        "scoring random")
     policies = {
         "expert": store(expert_params, f"{env}/expert.msgpack", {"step": expert["step"], **expert_score}),
-        "medium": store(load(medium["step"]), f"{env}/medium.msgpack", {"step": medium["step"],
-                                                                        **score(load(medium["step"]))}),
+        "medium": store(load(medium["step"]), f"{env}/medium.msgpack", {"step": medium["step"], **medium_score}),
         "random": store(random_params, f"{env}/random.msgpack", {"step": 0, **score(random_params)}),
     }
     warmup = int(config["warmup_steps"])
@@ -123,7 +147,8 @@ def export_run(run_dir: str | Path, episodes: int = 100, log=print) -> dict:
         "reference_returns": {"random": policies["random"]["return_mean"], "expert": policies["expert"]["return_mean"]},
         "replay_path": {"warmup_steps": warmup, "size": int(medium["step"]), "segments": segments},
         "expert_rule": "best 100-episode score of the 3 best-returning snapshots in the last 20% of the run",
-        "medium_rule": "snapshot within 25% of expert/3, step closest to D4RL's medium-replay size",
+        "medium_rule": MEDIUM_RULE,
+        "medium_target": medium_record,
     }
     manifest = zoo.load_manifest()
     manifest.setdefault("envs", {})[env] = entry
