@@ -157,6 +157,32 @@ def test_minari_export_reads_back_identically(use_zoo, tmp_path, monkeypatch):
         np.testing.assert_array_equal(getattr(copy, key), getattr(original, key), err_msg=key)
 
 
+def test_minari_reference_scores_round_trip_and_normalize_its_datasets(use_zoo, tmp_path, monkeypatch):
+    """The export writes the zoo's v5 random/expert returns as ref_min_score/ref_max_score (Minari's names)
+    and an eval_env_spec; reading it back, `orad data info` normalizes against them, labelled, and not
+    against D4RL's; a Minari dataset without them falls back to D4RL's references."""
+    minari_root = tmp_path / "minari"
+    env = {"MINARI_DATASETS_PATH": str(minari_root), "ORAD_ZOO": str(use_zoo)}
+    path = builder.build("hopper-random", tmp_path / "r.hdf5", transitions=1500, seed=0)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    folder = minari.write(d4rl.read(path), "orad/hopper/random-v0")
+    refs = json.loads((use_zoo / "manifest.json").read_text())["envs"]["hopper"]["reference_returns"]
+    meta = json.loads((folder / "data" / "metadata.json").read_text())
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == (refs["random"], refs["expert"])
+    assert json.loads(meta["eval_env_spec"]) == {"id": "Hopper-v5", "max_episode_steps": 1000}
+    done = run_cli("data", "info", "orad/hopper/random-v0", "--json", env=env)
+    assert done.returncode == 0, done.stderr
+    info = json.loads(done.stdout)
+    returns = d4rl.read(path).episode_returns.mean()
+    expected = 100 * (returns - refs["random"]) / (refs["expert"] - refs["random"])
+    assert info["return_normalized_minari_refs"] == pytest.approx(expected)
+    assert "return_normalized_d4rl" not in info and "ref_min_score" in info["minari_ref_scores"]
+    del meta["ref_min_score"], meta["ref_max_score"]
+    (folder / "data" / "metadata.json").write_text(json.dumps(meta))
+    info = json.loads(run_cli("data", "info", "orad/hopper/random-v0", "--json", env=env).stdout)
+    assert "return_normalized_d4rl" in info and "return_normalized_minari_refs" not in info
+
+
 def test_online_sac_resumes_after_sigkill(tmp_path):
     out = tmp_path / "sac"
     cmd = [sys.executable, "-m", "orad.cli", "zoo", "train", "hopper", "--out", str(out), "--total-steps", "4000",

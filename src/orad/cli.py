@@ -142,12 +142,21 @@ def cmd_data_info(args) -> int:
     from orad.scores import normalized_score
 
     dataset, spec = load_dataset(args.path, args.env, log=_log(args))
-    info = {**dataset.summary(), "env": spec.name, "gym_id": spec.gym_id,
-            "return_normalized_d4rl": float(normalized_score(spec, dataset.episode_returns).mean())}
+    info = {**dataset.summary(), "env": spec.name, "gym_id": spec.gym_id}
+    if "ref_min_score" in dataset.metadata:  # a Minari dataset normalizes against its own references
+        low, high = dataset.metadata["ref_min_score"], dataset.metadata["ref_max_score"]
+        info["return_normalized_minari_refs"] = float(100 * (dataset.episode_returns.mean() - low) / (high - low))
+        info["minari_ref_scores"] = f"{low:.6g} / {high:.6g} (ref_min_score / ref_max_score of its metadata)"
+        return _print_info(info, args)
+    info["return_normalized_d4rl"] = float(normalized_score(spec, dataset.episode_returns).mean())
     try:
         info["return_normalized_v5"] = float(normalized_score(spec, dataset.episode_returns, "v5").mean())
     except OradError:
         pass  # no v5 references for this environment in the zoo yet
+    return _print_info(info, args)
+
+
+def _print_info(info: dict, args) -> int:
     if args.json:
         _print_json(info)
     else:

@@ -117,7 +117,10 @@ def read(name_or_path: str | os.PathLike, env: str | None = None) -> Dataset:
         arrays = {k: np.concatenate(v) for k, v in parts.items()}
     except ValueError as err:
         raise DatasetError(f"{data_file}: episodes have inconsistent shapes ({err})") from None
-    return from_arrays(arrays, source, env=env or _env_from_metadata(folder), metadata={"format": "minari"})
+    metadata = {"format": "minari"}
+    if (references := reference_scores(folder)) is not None:
+        metadata["ref_min_score"], metadata["ref_max_score"] = references
+    return from_arrays(arrays, source, env=env or _env_from_metadata(folder), metadata=metadata)
 
 
 def write(dataset: Dataset, dataset_id: str) -> Path:
@@ -147,8 +150,38 @@ def write(dataset: Dataset, dataset_id: str) -> Path:
                 group.attrs["id"] = i
             f.attrs["total_episodes"] = len(starts)
             f.attrs["total_steps"] = dataset.size
-    write_json(folder / "metadata.json", {
+    metadata = {
         "dataset_id": dataset_id, "total_episodes": int(len(starts)), "total_steps": dataset.size,
         "env_spec": json.dumps({"id": gym_id}), "author": "orad", "minari_version": "0.5",
-    })
+        "eval_env_spec": json.dumps({"id": gym_id, "max_episode_steps": 1000}),
+    }
+    references = _zoo_references(dataset.env)
+    if references is not None:  # Minari's convention: the returns that normalize to 0 and 100
+        metadata["ref_min_score"], metadata["ref_max_score"] = references
+    write_json(folder / "metadata.json", metadata)
     return folder.parent
+
+
+def _zoo_references(env: str | None) -> tuple[float, float] | None:
+    """The zoo's own v5 random and expert returns for `env` (what orad's datasets are normalized against on
+    v5), or None when the zoo has no entry for it."""
+    from orad.errors import OradError
+    from orad.zoo import env_manifest
+
+    try:
+        refs = env_manifest(env)["reference_returns"] if env else None
+    except OradError:
+        return None
+    return (float(refs["random"]), float(refs["expert"])) if refs else None
+
+
+def reference_scores(folder: Path) -> tuple[float, float] | None:
+    """(ref_min_score, ref_max_score) from a Minari dataset's metadata.json, when it has both."""
+    try:
+        meta = json.loads((folder / "metadata.json").read_text())
+    except (OSError, ValueError):
+        return None
+    low, high = meta.get("ref_min_score"), meta.get("ref_max_score")
+    if isinstance(low, (int, float)) and isinstance(high, (int, float)) and high != low:
+        return float(low), float(high)
+    return None
