@@ -233,6 +233,14 @@ def test_a_committable_bundle_warm_starts_a_long_run(sac_run, tmp_path):
     steps = [json.loads(line)["step"] for line in (out / "snapshots.jsonl").read_text().splitlines()]
     assert steps == [2000, 4000]  # the bundle's path snapshot, then the new one
     assert (out / "snapshots" / "step_00002000.msgpack").is_file() and (out / "done").is_file()
+    # a bundle whose logs ran past its checkpoint (the run went on after it): those rows are not kept
+    with open(bundle / "snapshots.jsonl", "a") as f:
+        f.write(json.dumps({"step": 3500, "return_mean": 1.0}) + "\n")
+    shutil.copy(bundle / "snapshots" / "step_00002000.msgpack", bundle / "snapshots" / "step_00003500.msgpack")
+    again = tmp_path / "continued-again"
+    train_online_sac(config, again, log=lambda _: None, warm_start=bundle)
+    steps = [json.loads(line)["step"] for line in (again / "snapshots.jsonl").read_text().splitlines()]
+    assert steps == [2000, 4000] and not (again / "snapshots" / "step_00003500.msgpack").exists()
 
 
 def test_replay_buffer_device_mirror_matches_the_host_ring_through_wraparound():

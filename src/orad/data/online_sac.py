@@ -185,10 +185,15 @@ def export_bundle(run_dir: str | Path, dest: str | Path, snapshot_stride: int = 
 
 def _warm_start(out: Path, bundle: Path, state: sac.SACState) -> tuple[sac.SACState, dict]:
     networks, meta = checkpoint.load(bundle / BUNDLE_NETWORKS, _networks(state))
+    step = int(meta["step"])
+    # A bundle's logs and snapshots may run past its checkpoint (the run went on after it): keep only what the
+    # networks have seen, so the continued run does not log those steps twice.
     for name in ("metrics.jsonl", "snapshots.jsonl"):
         fileio.write_bytes(out / name, (bundle / name).read_bytes())
+        fileio.truncate_jsonl(out / name, step)
     for snap in (bundle / "snapshots").glob("step_*.msgpack"):
-        fileio.write_bytes(out / "snapshots" / snap.name, snap.read_bytes())
+        if int(snap.stem.split("_")[1]) <= step:
+            fileio.write_bytes(out / "snapshots" / snap.name, snap.read_bytes())
     return state.replace(**networks), meta
 
 
