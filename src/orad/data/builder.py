@@ -53,9 +53,11 @@ def _replay_rows(env: str, transitions: int | None, seed: int, progress) -> dict
     parts, done = [], 0
     segments = [(None, 0, path["warmup_steps"])] + [(s, s["start"], s["steps"]) for s in path["segments"]]
     for k, (segment, _start, steps) in enumerate(segments):
+        if done >= total:
+            break
         steps = min(steps, total - done)
         if steps <= 0:
-            break
+            continue  # a segment the warm-up covers entirely (its first snapshot came at the warm-up's end)
         if segment is None:
             act = rollout.uniform_behaviour(spec.act_dim, seed)
         else:
