@@ -145,12 +145,13 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         if run is None:
             continue
         config = json.loads(run["config"])
-        meta[method_name(config)] = {k: config[k] for k in ("algo", "defense", "training_attack")}
+        method = method_name(config)
+        meta[method] = {k: config[k] for k in ("algo", "defense", "training_attack")}
         used_runs.append({**config, "data": json.loads(run.get("data") or "null")})
         used_evals.append(row)
         name = evaluation_name(row["attack"], row["eps"])
         evaluations[name] = (name, row["attack"], 0.0 if row["attack"] == "clean" else row["eps"])
-        cell = by_lam[method_name(config)][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
+        cell = by_lam[method][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
         cell.scores.setdefault(name, {})[config["seed"]] = row["normalized_mean"]
         cell.runs[config["seed"]] = {"wall_clock_s": run["wall_clock_s"], "updates_per_s": run["updates_per_s"],
                                      "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
@@ -210,10 +211,10 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
 
     attacked = [json.loads(r["protocol"]) for r in evals if r["protocol"] and r["attack"] != "clean"]
     canonical = [(r["attack"], json.loads(canonical_protocol(r["attack"], r["protocol"]))) for r in evals]
-    algo_of_run = {}  # the actor attack's divergence per algorithm, as stored
+    divergences: dict = {}  # the actor attack's divergence per algorithm, as stored
     for config, (attack, settings) in zip(configs, canonical):
         if attack == "actor":
-            algo_of_run.setdefault(TITLES.get(config["algo"], config["algo"]), set()).add(settings["divergence"])
+            divergences.setdefault(TITLES.get(config["algo"], config["algo"]), set()).add(settings["divergence"])
     steps: dict = {}
     for c in configs:
         steps.setdefault(TITLES.get(c["algo"], c["algo"]), set()).add(c["steps"])
@@ -236,7 +237,7 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
         "eps": sorted({r["eps"] for r in evals if r["attack"] != "clean"}),
         "pgd_steps": sorted({p.get("pgd_steps") for p in attacked if "pgd_steps" in p}),
         "step_size": sorted({str(p.get("step_size")) for p in attacked if "step_size" in p}),
-        "actor_attack_divergence": {k: sorted(v) for k, v in algo_of_run.items()},
+        "actor_attack_divergence": {k: sorted(v) for k, v in divergences.items()},
         "robust_critic_q_r": sorted({settings["q_r"] for attack, settings in canonical if attack == "robust_critic"}),
         "lambdas": sorted({c["lam"] for c in configs if c["defense"] != "none"}),
         "lambda_selection": select,
