@@ -23,7 +23,8 @@ from conftest import run_cli
 from test_evaluate import _random_policy_return
 
 OBS, ACT = 5, 2
-TINY = {"td3bc": {}, "cql": {"n_actions": 3}, "bcq": {"n_action_samples": 3, "vae_hidden": (16, 16)}}
+TINY = {"td3bc": {}, "cql": {"n_actions": 3}, "bcq": {"n_action_samples": 3, "vae_hidden": (16, 16)},
+        "iql": {"reward_scale": 1.0, "actor_decay_steps": 100}}  # IQL's data-dependent fields, resolved by hand
 
 
 def _config(name: str, hidden=(16, 16), batch_size=8, **extra):
@@ -131,6 +132,7 @@ LEARN = {  # small networks; steps chosen so each run takes seconds here
     "td3bc": dict(hidden=(256, 256), steps=2000),
     "cql": dict(hidden=(64, 64), steps=2000, batch_size=128),
     "bcq": dict(hidden=(64, 64), steps=2000, batch_size=128, vae_hidden=(64, 64)),
+    "iql": dict(hidden=(256, 256), steps=2000, batch_size=128),  # at 64-64 its AWR weights are still noise here
 }
 
 
@@ -164,7 +166,7 @@ def _train_in_memory(algo, config, defense_config, data, lower, upper, updates: 
 OBS_HOPPER, ACT_HOPPER = 11, 3
 # CQL's losses are on the scale of Q itself (TD3+BC normalizes its actor loss by |Q|; BCQ's VAE loss is O(0.1)),
 # so the same lambda regularizes CQL far less: the test uses a lambda of the size CQL needs to show the effect.
-DEFENSE_LAM = {"td3bc": 10.0, "cql": 100.0, "bcq": 10.0}
+DEFENSE_LAM = {"td3bc": 10.0, "cql": 100.0, "bcq": 10.0, "iql": 10.0}
 # With the authors' convention (Q(s, a) a fixed target) the critic defense does not lower CQL's or BCQ's critic
 # sensitivity in these 800 steps (measured: CQL 0.114 -> 0.100 at lambda 10, and at lambda 100 its Q grows to
 # ~390 and the sensitivity to 12.2; BCQ 0.066 -> 0.079 at lambda 10, 0.117 at 30), while with gradients through
@@ -184,6 +186,7 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
     mean, std = dataset.observation_stats()
     data = to_transitions(dataset, mean, std)
     algo, config, _ = _learn_config(name)
+    config = algo.resolved(config, dataset, 800)  # IQL: its reward scale from the data, its actor decay
     defense_config = DefenseConfig(kind=kind, lam=DEFENSE_LAM[name], **DEFENSE_CONVENTIONS.get((name, kind), {}))
     updates = 800 // algo.steps_per_update(config)
     plain = _train_in_memory(algo, config, DefenseConfig(), data, None, None, updates)
@@ -239,3 +242,20 @@ def test_divergence_stops_with_a_clear_message(small_dataset_path, tmp_path):
     assert "orad: error: training diverged: critic_loss" in done.stderr and "Traceback" not in done.stderr
     assert "no checkpoint had been written yet" in done.stderr
     assert not (out / "policy.msgpack").exists() and not (out / "result.json").exists()
+
+
+def test_iql_value_regression_is_an_expectile():
+    """IQL's L2_tau has its minimum at the tau-expectile (found here by bisection on its defining equation
+    tau E[(u - v)+] = (1 - tau) E[(v - u)+]); tau = 0.5 gives the mean."""
+    from orad.algos import iql
+
+    u = np.random.default_rng(0).standard_normal(4001) ** 3  # skewed, so expectiles differ from the mean
+    for tau in (0.5, 0.7, 0.9):
+        lo, hi = u.min(), u.max()
+        for _ in range(100):
+            v = (lo + hi) / 2
+            lo, hi = (v, hi) if tau * np.maximum(u - v, 0).mean() > (1 - tau) * np.maximum(v - u, 0).mean() else (lo, v)
+        grad = jax.grad(lambda c: iql.expectile_loss(jnp.asarray(u) - c, tau))(jnp.asarray(v))
+        assert abs(float(grad)) < 1e-4, (tau, float(grad))
+        if tau == 0.5:
+            assert abs(v - u.mean()) < 1e-6

@@ -125,7 +125,7 @@ def test_validate_reports_checks_and_warnings_as_json(tmp_path, capsys):
         (["train", "--steps", "0", "--out", "X"], "--steps must be a positive integer (got 0)"),
         (["train", "--steps", "-10", "--out", "X"], "--steps must be a positive integer (got -10)"),
         (["train", "--steps", "1001", "--out", "X"], "--steps must be a multiple of 2"),
-        (["train", "--algo", "sac9", "--out", "X"], "unknown algorithm 'sac9'; valid algorithms: bcq, cql, td3bc"),
+        (["train", "--algo", "sac9", "--out", "X"], "unknown algorithm 'sac9'; valid algorithms: bcq, cql, iql, td3bc"),
         (["train", "--phi", "0.1", "--out", "X"], "--phi not an option of td3bc"),
         (["train", "--defense", "critc", "--out", "X"], "unknown defense 'critc'; valid defenses: none, critic, actor"),
         (["train", "--defense", "critic", "--defense-attack", "robust_critic", "--out", "X"],

@@ -87,24 +87,35 @@ def _add_dataclass_options(parser: argparse.ArgumentParser, cls: type, skip: tup
 
 
 def _add_algorithm_options(parser: argparse.ArgumentParser) -> None:
-    """The hyperparameters of every algorithm, one flag per name; the help says which algorithms use it."""
+    """The hyperparameters of every algorithm. Each field is `--ALGO-NAME` (e.g. --td3bc-alpha), accepted only
+    with that --algo; the short `--NAME` sets the field of that name of whichever algorithm --algo chose, so two
+    algorithms may own fields of the same name with different meanings (the help gives each one's)."""
     from orad.algos import ALGORITHMS
 
     seen: dict[str, list] = {}
     for algo in ALGORITHMS.values():
         types = field_types(algo.config_cls)
         for field in dataclasses.fields(algo.config_cls):
-            if _converter(types[field.name], field.default) is not None:
-                seen.setdefault(field.name, []).append((algo, field, types[field.name]))
-    group = parser.add_argument_group("algorithm hyperparameters (each applies to the algorithms named)")
+            converted = _converter(types[field.name], field.default)
+            if converted is not None:
+                seen.setdefault(field.name, []).append((algo, field, converted))
+                parser.add_argument(f"--{algo.name}-{field.name.replace('_', '-')}", dest=f"algo.{algo.name}.{field.name}",
+                                    type=converted[0], default=None, help=argparse.SUPPRESS)
+    group = parser.add_argument_group(
+        "algorithm hyperparameters", "each applies to the algorithms named; every one is also --ALGO-NAME "
+        "(e.g. --td3bc-alpha, --cql-n-actions), accepted only with that --algo")
     for name, uses in seen.items():
-        converter, _ = _converter(uses[0][2], uses[0][1].default)
-        shown = [(a.name, _converter(t, f.default)[1]) for a, f, t in uses]
-        names = "/".join(a for a, _ in shown)
-        defaults = f"{names}; default {shown[0][1]}" if len({v for _, v in shown}) == 1 else \
-            ", ".join(f"{a} {v}" for a, v in shown)
-        group.add_argument("--" + name.replace("_", "-"), dest="algo_" + name, type=converter, default=None,
-                           metavar=name.upper(), help=f"{uses[0][1].metadata.get('help', '')} ({defaults})")
+        helps = {f.metadata.get("help", "") for _, f, _ in uses}
+        shown = [(a.name, converted[1]) for a, _, converted in uses]
+        if len(helps) == 1:
+            names = "/".join(a for a, _ in shown)
+            defaults = f"{names}; default {shown[0][1]}" if len({v for _, v in shown}) == 1 else \
+                ", ".join(f"{a} {v}" for a, v in shown)
+            text = f"{helps.pop()} ({defaults})"
+        else:  # the same name means different things to different algorithms: say each
+            text = "; ".join(f"{a.name}: {f.metadata.get('help', '')} (default {c[1]})" for a, f, c in uses)
+        group.add_argument("--" + name.replace("_", "-"), dest="algo_" + name, type=uses[0][2][0], default=None,
+                           metavar=name.upper(), help=text)
 
 
 def _algorithm_config_from_args(algo, args: argparse.Namespace):
@@ -117,6 +128,16 @@ def _algorithm_config_from_args(algo, args: argparse.Namespace):
     if foreign:
         raise ConfigError(f"{', '.join('--' + f.replace('_', '-') for f in foreign)} not an option of "
                           f"{algo.name} (--algo {algo.name}); see `orad train --help`")
+    for key, value in vars(args).items():
+        if not key.startswith("algo.") or value is None:
+            continue
+        _, owner, name = key.split(".", 2)
+        flag = f"--{owner}-{name.replace('_', '-')}"
+        if owner != algo.name:
+            raise ConfigError(f"{flag} is an option of {owner}, not of {algo.name} (--algo {algo.name})")
+        if name in given and given[name] != value:
+            raise ConfigError(f"{flag} {value} and --{name.replace('_', '-')} {given[name]} disagree; give one")
+        given[name] = value
     return algo.config_cls(**given)
 
 

@@ -172,6 +172,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     algo, algo_config = validate(config)
     jaxsetup.configure()
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
+    algo_config = algo.resolved(algo_config, dataset, config.steps)
     run = RunDir.at(out)
     defense_config = config.resolved_defense
     resuming = run.claim(_identity(config, algo_config, env_spec, dataset), upgrade=_upgrade_identity)
@@ -213,6 +214,7 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
     base = configs[0]
     jaxsetup.configure()
     dataset, env_spec = load_dataset(base.dataset, base.env or None, log=log)
+    algo_config = algo.resolved(algo_config, dataset, base.steps)
     runs = [RunDir.at(o) for o in outs]
     identities = [_identity(c, algo_config, env_spec, dataset) for c in configs]
     for run, identity in zip(runs, identities):

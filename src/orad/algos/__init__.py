@@ -11,11 +11,12 @@ objective it regularizes. The training loop (training.py) scans it and vmaps it 
 
 from __future__ import annotations
 
-from orad.algos import bcq, cql, td3bc
+from orad.algos import bcq, cql, iql, td3bc
 from orad.algos.common import Algorithm
 from orad.errors import ConfigError
 
-ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (td3bc.ALGORITHM, cql.ALGORITHM, bcq.ALGORITHM)}
+ALGORITHMS: dict[str, Algorithm] = {a.name: a for a in (td3bc.ALGORITHM, cql.ALGORITHM, bcq.ALGORITHM,
+                                                          iql.ALGORITHM)}
 
 
 def get_algorithm(name: str) -> Algorithm:

@@ -50,6 +50,12 @@ class Algorithm:
     # (config, actor_params, normalized_obs) -> (mean, log_std) for Gaussian actors; None for deterministic ones
     action_distribution: Callable[..., Any] | None = None
     shown_metrics: tuple[str, ...] = ()  # metrics of its own that progress lines show after UPDATE_METRICS
+    # (config, dataset, steps) -> config with its "auto" (0) fields filled from the data and the run's length,
+    # applied once when training starts (run.json records the result); None: the config is used as given
+    resolve_config: Callable[..., Any] | None = None
+
+    def resolved(self, config, dataset, steps: int):
+        return config if self.resolve_config is None else self.resolve_config(config, dataset, steps)
 
     @property
     def actor_divergence(self) -> str:
@@ -70,14 +76,15 @@ class Algorithm:
                            action_divergence=divergence)
 
 
-def check_fields(config, unit_interval: tuple[str, ...] = ()) -> None:
-    """The checks every hyperparameter config shares: counts and sizes positive, rates and weights finite and
-    non-negative, layer widths positive integers, the fields named in `unit_interval` within [0, 1]."""
+def check_fields(config, unit_interval: tuple[str, ...] = (), zero_means_auto: tuple[str, ...] = ()) -> None:
+    """The checks every hyperparameter config shares: counts and sizes positive (or 0 for the integer fields
+    named in `zero_means_auto`), rates and weights finite and non-negative, layer widths positive integers, the
+    fields named in `unit_interval` within [0, 1]."""
     for field in dataclasses.fields(config):
         value, flag = getattr(config, field.name), "--" + field.name.replace("_", "-")
         if isinstance(value, bool):
             continue
-        if isinstance(value, int) and value < 1:
+        if isinstance(value, int) and value < (0 if field.name in zero_means_auto else 1):
             raise ConfigError(f"{flag} must be a positive integer (got {value})")
         if isinstance(value, float) and not (np.isfinite(value) and value >= 0):
             raise ConfigError(f"{flag} must be a non-negative number (got {value})")
@@ -90,20 +97,27 @@ def check_fields(config, unit_interval: tuple[str, ...] = ()) -> None:
 class Optimized(struct.PyTreeNode):
     """Parameters and their Adam state, kept together; `apply(grads)` is one optimizer step.
 
-    The learning rate is a static field (not a traced value), so two states made with the same rate have the
-    same tree structure (stackable across seeds, restorable from a checkpoint)."""
+    The learning rate (and, when `cosine_decay_steps` > 0, its cosine decay to 0 over that many steps) are
+    static fields (not traced values), so two states made with the same settings have the same tree structure
+    (stackable across seeds, restorable from a checkpoint)."""
 
     params: Any
     opt_state: Any
     lr: float = struct.field(pytree_node=False)
+    cosine_decay_steps: int = struct.field(pytree_node=False, default=0)
 
     @classmethod
-    def create(cls, params, lr: float) -> Optimized:
-        return cls(params=params, opt_state=optax.adam(lr).init(params), lr=lr)
+    def create(cls, params, lr: float, cosine_decay_steps: int = 0) -> Optimized:
+        return cls(params=params, opt_state=_adam(lr, cosine_decay_steps).init(params), lr=lr,
+                   cosine_decay_steps=cosine_decay_steps)
 
     def apply(self, grads) -> Optimized:
-        updates, opt_state = optax.adam(self.lr).update(grads, self.opt_state, self.params)
+        updates, opt_state = _adam(self.lr, self.cosine_decay_steps).update(grads, self.opt_state, self.params)
         return self.replace(params=optax.apply_updates(self.params, updates), opt_state=opt_state)
+
+
+def _adam(lr: float, cosine_decay_steps: int) -> optax.GradientTransformation:
+    return optax.adam(optax.cosine_decay_schedule(lr, cosine_decay_steps) if cosine_decay_steps else lr)
 
 
 def twin_critics(hidden) -> CriticEnsemble:
