@@ -18,6 +18,7 @@ from orad.attacks import AttackConfig, AttackModel, make_attack
 from orad.data import d4rl
 from orad.defenses import DefenseConfig, make_defense
 from orad.envs import ENVS
+from orad.scores import normalized_score
 from orad.training import init_state, make_train_chunk, to_transitions
 from conftest import run_cli
 from test_evaluate import _random_policy_return
@@ -59,7 +60,7 @@ def test_update_contract(name, kind):
     obs = jax.random.normal(jax.random.key(3), (6, OBS))
     action = algo.act(config, algo.actor_params(new), obs, jax.random.key(4))
     assert action.shape == (6, ACT) and float(jnp.abs(action).max()) <= 1.0
-    grad = jax.grad(lambda o: algo.attack_actor(config, algo.actor_params(new), o).sum())(obs)
+    grad = jax.grad(lambda o: algo.deterministic_action(config, algo.actor_params(new), o).sum())(obs)
     assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).sum()) > 0
     assert algo.q_value(config, algo.critic_params(new), obs, action).shape == (6,)
 
@@ -121,8 +122,8 @@ def test_training_attack_stays_in_the_ball_and_uses_the_current_networks():
     perturbed = defense.perturb(state, obs, jax.random.key(2))
     assert float(jnp.abs(perturbed - obs).max()) <= 0.05 + 1e-6
     critic, actor = algo.critic_params(state), algo.actor_params(state)
-    q_clean = algo.q_value(config, critic, obs, algo.attack_actor(config, actor, obs))
-    q_attacked = algo.q_value(config, critic, obs, algo.attack_actor(config, actor, perturbed))
+    q_clean = algo.q_value(config, critic, obs, algo.deterministic_action(config, actor, obs))
+    q_attacked = algo.q_value(config, critic, obs, algo.deterministic_action(config, actor, perturbed))
     assert float(q_attacked.mean()) < float(q_clean.mean())  # the critic attack lowers Q(s, pi(s~))
 
 
@@ -152,7 +153,7 @@ def test_each_algorithm_learns_on_real_data(name, small_dataset_path, tmp_path):
                      tmp_path / name, progress=False, log=lambda _: None)
     assert run.updates_per_s > 0 and run.wall_clock_s > 0
     result = orad.evaluate(orad.load_policy(tmp_path / name), episodes=5)
-    random_score = ENVS["hopper"].normalized_score(_random_policy_return(5, 12345))
+    random_score = normalized_score(ENVS["hopper"], _random_policy_return(5, 12345))
     assert result.normalized.mean() > random_score + 5, (name, result.normalized.mean(), random_score)
 
 
@@ -193,7 +194,7 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
     defended = _train_in_memory(algo, config, defense_config, data, None, None, updates)
 
     obs, action = data.obs[:1024], data.action[:1024]
-    model = AttackModel(actor=lambda p, o: algo.attack_actor(config, p, o),
+    model = AttackModel(actor=lambda p, o: algo.deterministic_action(config, p, o),
                         q=lambda p, o, a: algo.q_value(config, p, o, a))
     attack = jax.jit(make_attack(defense_config.training_attack, model, AttackConfig()))
 
@@ -203,7 +204,7 @@ def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_pat
         if kind == "critic":
             q = lambda o: algo.q_value(config, params["critic"], o, action)  # noqa: E731
             return float(jnp.abs(q(perturbed) - q(obs)).mean())
-        pi = lambda o: algo.attack_actor(config, params["actor"], o)  # noqa: E731
+        pi = lambda o: algo.deterministic_action(config, params["actor"], o)  # noqa: E731
         return float(jnp.linalg.norm(pi(perturbed) - pi(obs), axis=-1).mean())
 
     without, with_defense = sensitivity(plain), sensitivity(defended)

@@ -89,15 +89,15 @@ def test_on_a_trained_run_critic_and_actor_attacks_beat_random(trained_run, smal
     obs = jnp.asarray(policy.normalize(dataset.observations[::20][:256]))
     params = {"actor": jax.tree.map(lambda p: p[0], policy.actor_params),
               "critic": jax.tree.map(lambda p: p[0], policy.critic_params)}
-    model = AttackModel(actor=policy.attack_actor, q=policy.q_value)
+    model = AttackModel(actor=policy.deterministic_action, q=policy.q_value)
     config = AttackConfig()  # the paper's eps 0.05, 5 steps of 0.01
     perturbed = {name: make_attack(name, model, config)(params, obs, jax.random.key(0))
                  for name in ("random", "critic", "actor")}
-    q_after = {n: float(policy.q_value(params["critic"], obs, policy.attack_actor(params["actor"], x)).mean())
+    q_after = {n: float(policy.q_value(params["critic"], obs, policy.deterministic_action(params["actor"], x)).mean())
                for n, x in perturbed.items()}
     assert q_after["critic"] < q_after["random"], q_after
-    clean_action = policy.attack_actor(params["actor"], obs)
-    moved = {n: float(jnp.linalg.norm(policy.attack_actor(params["actor"], x) - clean_action, axis=-1).mean())
+    clean_action = policy.deterministic_action(params["actor"], obs)
+    moved = {n: float(jnp.linalg.norm(policy.deterministic_action(params["actor"], x) - clean_action, axis=-1).mean())
              for n, x in perturbed.items()}
     assert moved["actor"] > moved["random"], moved
 
@@ -198,6 +198,9 @@ def test_attack_cli_table_json_and_bad_input(trained_run, capsys):
     fit_report = json.loads(capsys.readouterr().out)["robust_critic_fit"]
     assert [row["seed"] for row in fit_report["per_seed"]] == [0, 1] and fit_report["fit_version"] == 2
     assert all(row["smoothness_last"] > 0 and row["td_error_last"] > 0 for row in fit_report["per_seed"])
+    assert cli.main([a for a in robust if a != "--json"]) == 0  # the table, with Q_R's fit (read from the cache)
+    table = capsys.readouterr().out
+    assert "robust_critic" in table and "robust_critic_fit seed 1: td_error_first" in table, table
     bad = [
         (["--attacks", "robust_critic", "--rc-next-action", "greedy"], "next_action must be buffer or policy"),
         (["--attacks", "critic,fgsm"], "unknown attack(s) fgsm; valid: clean, random"),

@@ -10,15 +10,16 @@ import pytest
 import orad
 from conftest import run_cli
 from orad.envs import ENVS, get_env, make_env
+from orad.scores import normalized_score
 
 pytestmark = pytest.mark.slow
 
 
 def test_normalized_score_uses_the_d4rl_constants():
     hopper = get_env("Hopper-v5")
-    np.testing.assert_allclose(hopper.normalized_score([-20.272305, 3234.3]), [0.0, 100.0])
+    np.testing.assert_allclose(normalized_score(hopper, [-20.272305, 3234.3]), [0.0, 100.0])
     walker = get_env("walker2d-v2")
-    np.testing.assert_allclose(walker.normalized_score(1.629008 + (4592.3 - 1.629008) / 2), 50.0)
+    np.testing.assert_allclose(normalized_score(walker, 1.629008 + (4592.3 - 1.629008) / 2), 50.0)
     assert get_env("halfcheetah").gym_id == "HalfCheetah-v5"
 
 
@@ -42,10 +43,10 @@ def test_evaluation_is_reproducible_and_beats_a_random_policy(trained_run):
     second = orad.evaluate(policy, episodes=4)
     np.testing.assert_array_equal(first.returns, second.returns)
     assert first.returns.shape == (2, 4)
-    np.testing.assert_allclose(first.normalized, ENVS["hopper"].normalized_score(first.returns))
+    np.testing.assert_allclose(first.normalized, normalized_score(ENVS["hopper"], first.returns))
     other = orad.evaluate(policy, episodes=4, env_seed=777)
     assert not np.array_equal(first.returns, other.returns)  # the seeds really set the start states
-    random_score = ENVS["hopper"].normalized_score(_random_policy_return(4, 12345))
+    random_score = normalized_score(ENVS["hopper"], _random_policy_return(4, 12345))
     assert first.normalized.mean() > random_score + 5, (first.normalized.mean(), random_score)
 
 
@@ -61,7 +62,7 @@ def test_cli_train_then_eval_end_to_end(small_dataset_path, tmp_path):
     report = json.loads(evaluated.stdout)
     returns = np.asarray(report["returns"])
     assert returns.shape == (1, 3)
-    np.testing.assert_allclose(report["normalized"], ENVS["hopper"].normalized_score(returns))
+    np.testing.assert_allclose(report["normalized"], normalized_score(ENVS["hopper"], returns))
     np.testing.assert_allclose(report["return_mean"], returns.mean())
     assert (out / "eval_3ep_seed12345.json").is_file()
     table = run_cli("eval", str(out), "--episodes", "3")

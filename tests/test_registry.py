@@ -15,7 +15,7 @@ from orad.algos import ALGORITHMS
 from orad.algos.common import UPDATE_METRICS, Algorithm
 from orad.attacks import ATTACKS, AUXILIARIES, REGISTRY, TRAINING_ATTACKS, Attack
 from orad.defenses import DEFENSES, DefenseConfig, make_defense
-from test_algorithms import OBS, TINY, _config, _random_data
+from test_algorithms import OBS, _config, _random_data
 
 
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))

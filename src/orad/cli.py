@@ -99,8 +99,9 @@ def _add_algorithm_options(parser: argparse.ArgumentParser) -> None:
             converted = _converter(types[field.name], field.default)
             if converted is not None:
                 seen.setdefault(field.name, []).append((algo, field, converted))
-                parser.add_argument(f"--{algo.name}-{field.name.replace('_', '-')}", dest=f"algo.{algo.name}.{field.name}",
-                                    type=converted[0], default=None, help=argparse.SUPPRESS)
+                flag = f"--{algo.name}-{field.name.replace('_', '-')}"
+                parser.add_argument(flag, dest=f"algo.{algo.name}.{field.name}", type=converted[0], default=None,
+                                    help=argparse.SUPPRESS)
     group = parser.add_argument_group(
         "algorithm hyperparameters", "each applies to the algorithms named; every one is also --ALGO-NAME "
         "(e.g. --td3bc-alpha, --cql-n-actions), accepted only with that --algo")
@@ -462,30 +463,39 @@ def cmd_attack(args) -> int:
                   f"{r['normalized_std']:>7.2f} {change:>9}")
         if any(r["attack"] == "actor" for r in rows):
             print(f"actor attack maximizes: {policy.algo.actor_divergence}")
-        if robust_fit:
-            for row in robust_fit["per_seed"]:
-                print(f"Q_R seed {row['seed']}: TD error {row['td_error_first']:.3g} -> {row['td_error_last']:.3g} "
-                      f"(relative {row['relative_td_error_last']:.3g}), smoothness term {row['smoothness_first']:.3g} "
-                      f"-> {row['smoothness_last']:.3g}")
+        for record_name, record in fit_records.items():  # each auxiliary model's fit, one line per seed
+            for row in record.get("per_seed", []):
+                values = ", ".join(f"{k} {v:.3g}" for k, v in row.items() if k != "seed" and isinstance(v, float))
+                print(f"{record_name} seed {row['seed']}: {values}")
     return 0
 
 
 # ---- parser -------------------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    from orad.defenses import DefenseConfig
-    from orad.training import TrainConfig
-
     parser = argparse.ArgumentParser(
         prog="orad",
         description="Offline RL Attacks & Defenses: train offline RL policies on D4RL-style MuJoCo datasets, "
-        "evaluate them, and (in later versions) attack and defend them.",
+        "attack them through their observations, train defended policies, and report the results with reliable "
+        "statistics.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="Run `orad COMMAND --help` for each command's options.",
     )
     parser.add_argument("--version", action="version", version=f"orad {__version__}")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
+    _add_data_commands(commands)
+    _add_zoo_commands(commands)
+    _add_train_command(commands)
+    _add_sweep_command(commands)
+    _add_report_command(commands)
+    _add_eval_command(commands)
+    _add_attack_command(commands)
+    return parser
+
+
+def _add_data_commands(commands) -> None:
+    """`orad data info|validate|list|build`."""
     data = commands.add_parser("data", help="inspect, validate and list datasets",
                                description="Inspect, validate and list offline datasets.")
     data_commands = data.add_subparsers(dest="data_command", metavar="SUBCOMMAND", required=True)
@@ -523,6 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--json", action="store_true", help="print machine-readable JSON")
     sub.set_defaults(func=cmd_data_build)
 
+
+def _add_zoo_commands(commands) -> None:
+    """`orad zoo list|train|bundle|export`."""
     zoo_parser = commands.add_parser("zoo", help="the behaviour-policy zoo: list, train, export",
                                      description="Behaviour policies (SAC) the datasets are rolled out from.")
     zoo_commands = zoo_parser.add_subparsers(dest="zoo_command", metavar="SUBCOMMAND", required=True)
@@ -560,6 +573,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     sub.set_defaults(func=cmd_zoo_export)
 
+
+def _add_train_command(commands) -> None:
+    """`orad train`: the run, its defense and every algorithm's hyperparameters."""
+    from orad.defenses import DefenseConfig
+    from orad.training import TrainConfig
+
     train = commands.add_parser(
         "train", help="train an offline RL policy (resumes an unfinished run)",
         description="Train an offline RL algorithm on a dataset. Gradient steps run in compiled chunks; "
@@ -580,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     train.set_defaults(func=cmd_train)
 
+
+def _add_sweep_command(commands) -> None:
+    """`orad sweep`."""
     sweep = commands.add_parser(
         "sweep", help="run a grid of training runs and evaluations into a results store (resumable)",
         description="Expand an experiment spec (a TOML file, or a preset: paper, quick, smoke) into its training "
@@ -606,6 +628,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sweep.set_defaults(func=cmd_sweep)
 
+
+def _add_report_command(commands) -> None:
+    """`orad report`."""
     report = commands.add_parser(
         "report", help="tables and figures of a results store (Markdown, LaTeX, PNG)",
         description="Aggregate a sweep's results store into the paper's tables and figures, from the store alone:\n"
@@ -632,6 +657,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "takes ~25x longer)")
     report.set_defaults(func=cmd_report)
 
+
+def _add_eval_command(commands) -> None:
+    """`orad eval`."""
     evaluation = commands.add_parser(
         "eval", help="evaluate a trained run in its environment",
         description="Run N episodes per seed of a trained run in parallel gymnasium v5 environments and report raw "
@@ -646,6 +674,10 @@ def build_parser() -> argparse.ArgumentParser:
                             "zoo's own gymnasium v5 random/expert returns")
     evaluation.add_argument("--json", action="store_true", help="print machine-readable JSON")
     evaluation.set_defaults(func=cmd_eval)
+
+
+def _add_attack_command(commands) -> None:
+    """`orad attack`: the attacks, the eps-ball and each auxiliary model's settings."""
     from orad.attacks import ATTACKS, AUXILIARIES, REGISTRY
 
     attack = commands.add_parser(
@@ -680,7 +712,6 @@ def build_parser() -> argparse.ArgumentParser:
     attack.add_argument("--json", action="store_true", help="print machine-readable JSON")
     attack.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     attack.set_defaults(func=cmd_attack)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -8,13 +8,7 @@ mujoco-py; on v5 they are only approximate, which is why v5 references of our ow
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
-
 from orad.errors import ConfigError
-
-if TYPE_CHECKING:
-    import numpy as np
-
 
 @dataclass(frozen=True)
 class EnvSpec:
@@ -25,12 +19,6 @@ class EnvSpec:
     max_episode_steps: int
     d4rl_random_score: float
     d4rl_expert_score: float
-
-    def normalized_score(self, returns) -> np.ndarray:
-        """D4RL-normalized score (0 = random policy, 100 = D4RL expert) of raw returns; see orad.scores."""
-        from orad.scores import normalized_score
-
-        return normalized_score(self, returns, "d4rl")
 
 
 ENVS: dict[str, EnvSpec] = {

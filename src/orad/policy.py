@@ -49,9 +49,9 @@ class Policy:
         """Q of one seed's critic (the one attacks target) on normalized observations."""
         return self.algo.q_value(self.algo_config, params, obs_norm, action)
 
-    def attack_actor(self, params, obs_norm):
+    def deterministic_action(self, params, obs_norm):
         """One seed's differentiable action on normalized observations (what attacks differentiate through)."""
-        return self.algo.attack_actor(self.algo_config, params, obs_norm)
+        return self.algo.deterministic_action(self.algo_config, params, obs_norm)
 
     def act_normalized(self, params, obs_norm, key):
         """One seed's action on normalized observations, as the policy acts (BCQ samples: hence the key)."""

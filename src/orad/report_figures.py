@@ -1,4 +1,4 @@
-"""The report's PNG figures, drawn from the numbers of report.py's summary (matplotlib, no display needed).
+"""The report's PNG figures, drawn from the numbers of report.py's summary and report_data's matrices (matplotlib, no display needed).
 
 Each function draws one figure and writes nothing when the store holds nothing to draw (e.g. no learning
 curves recorded, a single radius), so a report never contains an empty plot.
@@ -89,19 +89,9 @@ def robustness(summary: dict, path: Path, note: str = "") -> None:
     _save(fig, path, note)
 
 
-def profiles(data, methods: list[str], path: Path, reps: int, note: str = "") -> None:
-    """Performance profiles over all datasets: clean, and attacked (each attack at the table eps a task)."""
-    from orad.report import score_matrix
-
-    attacked = data.attacked_evaluations
-    panels = {"clean": ["clean"], "attacked": attacked}
-    matrices: dict = {}
-    for panel, names in panels.items():
-        for method in methods:
-            parts = [score_matrix(data.cells[method], n, data.datasets) for n in names]
-            if parts and all(p is not None for p in parts):
-                runs = min(p.shape[0] for p in parts)
-                matrices.setdefault(panel, {})[method] = np.concatenate([p[:runs] for p in parts], axis=1)
+def profiles(matrices: dict, path: Path, reps: int, note: str = "") -> None:
+    """Performance profiles over all datasets, one panel per entry of `matrices` (panel -> method -> (runs,
+    datasets) scores: clean, and attacked with each attack at the table eps a task)."""
     if not matrices:
         return
     every = np.concatenate([m.ravel() for by_method in matrices.values() for m in by_method.values()])

@@ -150,7 +150,7 @@ def _perturb(config: BCQConfig, actor_params, obs, action):
     return _perturbation(config, action.shape[-1]).apply({"params": actor_params}, obs, action)
 
 
-def attack_actor(config: BCQConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+def deterministic_action(config: BCQConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """The differentiable surrogate pi~(s) = clip(a0 + xi(s, a0)), a0 = D(s, z = 0)."""
     a0 = _decode(config, jax.lax.stop_gradient(actor_params["vae"]), obs, None)
     return _perturb(config, actor_params["actor"], obs, a0)
@@ -229,7 +229,7 @@ def actor_step(config: BCQConfig, state: BCQState, batch: replay.Transition, key
     sampled = jax.lax.stop_gradient(_decode(config, state.vae.params, batch.obs, key))
 
     def loss_fn(params):
-        surrogate = lambda obs: attack_actor(config, {"vae": state.vae.params, "actor": params}, obs)  # noqa: E731
+        surrogate = lambda obs: deterministic_action(config, {"vae": state.vae.params, "actor": params}, obs)  # noqa: E731
         _, penalty = defenses.actor_terms(defense, surrogate, batch.obs, perturbed, batch.action)
         q = q_value(config, state.critic.params, batch.obs, _perturb(config, params, batch.obs, sampled))
         return -q.mean() + penalty, penalty
@@ -269,5 +269,5 @@ def steps_per_update(config: BCQConfig) -> int:
 
 ALGORITHM = Algorithm(
     name="bcq", title="BCQ", summary="Batch-Constrained deep Q-learning (Fujimoto, Meger & Precup, 2019)",
-    config_cls=BCQConfig, init=init, update=update, act=act, attack_actor=attack_actor, actor_params=actor_params,
+    config_cls=BCQConfig, init=init, update=update, act=act, deterministic_action=deterministic_action, actor_params=actor_params,
     critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update, shown_metrics=("vae_loss",))

@@ -42,8 +42,8 @@ class Algorithm:
     init: Callable[..., Any]  # (config, key, obs_dim, act_dim) -> state
     update: Callable[..., Any]  # (config, state, data: Transition, defense) -> (state, metrics); pure, jittable
     act: Callable[..., Any]  # (config, actor_params, normalized_obs, key) -> action (how the policy acts)
-    attack_actor: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action; differentiable
-    actor_params: Callable[[Any], Any]  # state -> the parameters `act` and `attack_actor` need
+    deterministic_action: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action; differentiable
+    actor_params: Callable[[Any], Any]  # state -> the parameters `act` and `deterministic_action` need
     critic_params: Callable[[Any], Any]  # state -> the parameters `q_value` needs
     q_value: Callable[..., Any]  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks target
     steps_per_update: Callable[[Any], int]  # gradient (critic) steps one `update` call performs
@@ -71,7 +71,7 @@ class Algorithm:
         divergence = None
         if self.action_distribution is not None:
             divergence = gaussian_kl(lambda p, obs: self.action_distribution(config, p, obs))
-        return AttackModel(actor=lambda p, obs: self.attack_actor(config, p, obs),
+        return AttackModel(actor=lambda p, obs: self.deterministic_action(config, p, obs),
                            q=lambda p, obs, a: self.q_value(config, p, obs, a), robust_q=robust_q,
                            action_divergence=divergence)
 

@@ -88,7 +88,7 @@ def action_distribution(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) 
     return TanhGaussianActor(config.hidden, tanh_gaussian_act_dim(actor_params)).apply({"params": actor_params}, obs)
 
 
-def attack_actor(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+def deterministic_action(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """The deterministic action tanh(mean(s))."""
     mean, _ = action_distribution(config, actor_params, obs)
     return jnp.tanh(mean)
@@ -96,7 +96,7 @@ def attack_actor(config: CQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.
 
 def act(config: CQLConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array | None = None) -> jnp.ndarray:
     """The policy acts deterministically at evaluation (the key is unused)."""
-    return attack_actor(config, actor_params, obs)
+    return deterministic_action(config, actor_params, obs)
 
 
 def actor_params(state: CQLState) -> Any:
@@ -211,6 +211,6 @@ def steps_per_update(config: CQLConfig) -> int:
 
 ALGORITHM = Algorithm(
     name="cql", title="CQL", summary="Conservative Q-Learning, SAC-style CQL(H) (Kumar et al., 2020)",
-    config_cls=CQLConfig, init=init, update=update, act=act, attack_actor=attack_actor, actor_params=actor_params,
+    config_cls=CQLConfig, init=init, update=update, act=act, deterministic_action=deterministic_action, actor_params=actor_params,
     critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update,
     action_distribution=action_distribution, shown_metrics=("cql_gap", "alpha"))

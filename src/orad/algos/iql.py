@@ -122,14 +122,14 @@ def action_distribution(config: IQLConfig, actor_params: Any, obs: jnp.ndarray) 
     return GaussianActor(config.hidden, _act_dim(actor_params)).apply({"params": actor_params}, obs)
 
 
-def attack_actor(config: IQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+def deterministic_action(config: IQLConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """The deterministic action: the Gaussian's mean."""
     return action_distribution(config, actor_params, obs)[0]
 
 
 def act(config: IQLConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array | None = None) -> jnp.ndarray:
     """The policy acts with its mean at evaluation, as the official code (the key is unused)."""
-    return attack_actor(config, actor_params, obs)
+    return deterministic_action(config, actor_params, obs)
 
 
 def actor_params(state: IQLState) -> Any:
@@ -234,7 +234,7 @@ def steps_per_update(config: IQLConfig) -> int:
 
 ALGORITHM = Algorithm(
     name="iql", title="IQL", summary="Implicit Q-Learning: expectile V, AWR actor (Kostrikov et al., 2022)",
-    config_cls=IQLConfig, init=init, update=update, act=act, attack_actor=attack_actor, actor_params=actor_params,
+    config_cls=IQLConfig, init=init, update=update, act=act, deterministic_action=deterministic_action, actor_params=actor_params,
     critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update,
     action_distribution=action_distribution, resolve_config=resolve_config,
     shown_metrics=("value_loss", "advantage"))

@@ -74,7 +74,7 @@ def init(config: TD3BCConfig, key: jax.Array, obs_dim: int, act_dim: int) -> TD3
                       actor_target=actor, critic_target=critic, rng=rng, step=jnp.zeros((), jnp.int32))
 
 
-def attack_actor(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
+def deterministic_action(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jnp.ndarray:
     """Deterministic action for normalized observations (..., obs_dim)."""
     act_dim = jax.tree.leaves(actor_params)[-1].shape[-1]  # the bias of the last layer
     return _actor_net(config, act_dim).apply({"params": actor_params}, obs)
@@ -82,7 +82,7 @@ def attack_actor(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray) -> jn
 
 def act(config: TD3BCConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array | None = None) -> jnp.ndarray:
     """The policy acts deterministically: pi(s) (the key is unused)."""
-    return attack_actor(config, actor_params, obs)
+    return deterministic_action(config, actor_params, obs)
 
 
 def actor_params(state: TD3BCState) -> Any:
@@ -100,7 +100,7 @@ def q_value(config: TD3BCConfig, critic_params: Any, obs: jnp.ndarray, action: j
 
 def smoothed_target_actions(config: TD3BCConfig, state: TD3BCState, next_obs: jnp.ndarray, key: jax.Array):
     """TD3's target policy smoothing: clip(pi'(s') + clip(N(0, sigma), -c, c), -a_max, a_max)."""
-    pi_next = attack_actor(config, state.actor_target, next_obs)
+    pi_next = deterministic_action(config, state.actor_target, next_obs)
     noise = jnp.clip(config.policy_noise * jax.random.normal(key, pi_next.shape), -config.noise_clip, config.noise_clip)
     return jnp.clip(pi_next + noise, -config.max_action, config.max_action)
 
@@ -182,6 +182,6 @@ def steps_per_update(config: TD3BCConfig) -> int:
 
 ALGORITHM = Algorithm(
     name="td3bc", title="TD3+BC", summary="TD3 with a behaviour-cloning term (Fujimoto & Gu, 2021)",
-    config_cls=TD3BCConfig, init=init, update=update, act=act, attack_actor=attack_actor, actor_params=actor_params,
+    config_cls=TD3BCConfig, init=init, update=update, act=act, deterministic_action=deterministic_action, actor_params=actor_params,
     critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update,
     shown_metrics=("bc_term", "q_weight"))

@@ -31,7 +31,6 @@ class AttackConfig:
     eps: float = option(0.05, "L-inf radius in normalized observation units (raw radius eps * std)")
     steps: int = option(5, "PGD steps (for a sampling attack: the rounds of candidates)")
     step_size: float = option(0.01, "PGD step (sign of the gradient times this)")
-    random_start: bool = option(True, "start PGD at a uniform random point of the ball")
     clip_to_data_range: bool = option(True, "also keep s~ inside the training data's observation range")
 
     def validate(self) -> AttackConfig:
@@ -100,11 +99,10 @@ def ball_bounds(obs: jnp.ndarray, eps: float, lower=None, upper=None) -> tuple[j
 
 def pgd(objective: Callable[[jnp.ndarray], jnp.ndarray], obs: jnp.ndarray, key: jax.Array, config: AttackConfig,
         lower=None, upper=None) -> jnp.ndarray:
-    """Maximize `objective` (a scalar: the sum of per-sample terms) over the ball around each row of `obs`."""
+    """Maximize `objective` (a scalar: the sum of per-sample terms) over the ball around each row of `obs`,
+    from a uniform random start in the ball (as the authors' code)."""
     lo, hi = ball_bounds(obs, config.eps, lower, upper)
-    start = obs + jax.random.uniform(key, obs.shape, minval=-config.eps, maxval=config.eps) if config.random_start \
-        else obs
-    x = jnp.clip(start, lo, hi)
+    x = jnp.clip(obs + jax.random.uniform(key, obs.shape, minval=-config.eps, maxval=config.eps), lo, hi)
     grad = jax.grad(objective)
 
     def step(_, x):

@@ -1,0 +1,313 @@
+"""What a report is made of: a results store read into cells (method x dataset -> per-seed scores per
+evaluation), the protocol every table and figure states, and the score matrices and aggregates that
+report.py (tables, summary.json), report_figures.py and report_paper.py draw from (see report.py)."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from orad import stats
+from orad.attacks import ATTACKS
+from orad.defenses import CONVENTIONS, LEGACY_CONVENTIONS
+from orad.experiments.spec import LEGACY_PROTOCOL
+from orad.algos import ALGORITHMS
+from orad.errors import ConfigError
+from orad.experiments.store import Store
+
+
+TITLES = {name: algo.title for name, algo in ALGORITHMS.items()}  # in the registry's order
+PAPER_EPS = 0.05
+
+
+def method_name(config: dict) -> str:
+    """'TD3+BC', 'TD3+BC + critic defense (critic)'; a defense trained with conventions other than the
+    defaults (orad.defenses) says which, so runs made differently are never pooled."""
+    title = TITLES.get(config["algo"], config["algo"])
+    if config["defense"] == "none":
+        return title
+    notes = convention_notes(config)
+    return f"{title} + {config['defense']} defense ({config['training_attack']}{'; ' + ', '.join(notes) if notes else ''})"
+
+
+def convention_notes(config: dict) -> list[str]:
+    """The non-default defense conventions of a store row's config that change its training."""
+    from orad.algos import get_algorithm
+
+    used = {k: config.get(k, LEGACY_CONVENTIONS[k]) for k in CONVENTIONS}
+    notes = []
+    if config["defense"] == "critic" and used["critic_reduce"] == "sum":
+        notes.append("twin sum")
+    if used["clean_target"] == "through":
+        notes.append("clean side trained")
+    if (config["training_attack"] == "actor" and used["actor_divergence"] == "squared_distance"
+            and get_algorithm(config["algo"]).actor_divergence != "squared_distance"):
+        notes.append("squared-distance actor attack")
+    return notes
+
+
+def evaluation_name(attack: str, eps: float) -> str:
+    return "clean" if attack == "clean" else f"{attack}@{eps:g}"
+
+
+def dataset_type(dataset: str) -> str:
+    """'walker2d-medium-replay' -> 'medium-replay'; a path's file stem otherwise."""
+    name = Path(dataset).stem
+    return name.split("-", 1)[1] if "-" in name else name
+
+
+@dataclass
+class Cell:
+    """One method on one dataset, at its selected lambda."""
+
+    lam: float
+    scores: dict  # {evaluation name: {seed: normalized score}}
+    runs: dict = field(default_factory=dict)  # {seed: {"wall_clock_s", "updates_per_s", "steps", "curve"}}
+
+
+@dataclass
+class Collected:
+    cells: dict  # {method: {dataset: Cell}}
+    evaluations: list  # [(name, attack, eps)], clean first
+    datasets: list
+    select: str
+    methods: dict = field(default_factory=dict)  # {method: {"algo", "defense", "training_attack"}}
+    protocol: dict = field(default_factory=dict)  # how the numbers were made (see `_protocol`)
+
+    @property
+    def attacks(self) -> list[str]:
+        return list(dict.fromkeys(a for _, a, _ in self.evaluations if a != "clean"))
+
+    @property
+    def table_eps(self) -> float | None:
+        radii = sorted({e for _, a, e in self.evaluations if a != "clean"})
+        if not radii:
+            return None
+        return PAPER_EPS if any(abs(e - PAPER_EPS) < 1e-12 for e in radii) else radii[0]
+
+    @property
+    def attacked_evaluations(self) -> list[str]:
+        """The table eps's attacks, each once (not worst@eps, which is made of them)."""
+        return [n for n in self.table_evaluations if n != "clean" and not n.startswith(WORST + "@")]
+
+    @property
+    def table_evaluations(self) -> list[str]:
+        eps = self.table_eps
+        return [n for n, a, e in self.evaluations if a == "clean" or abs(e - eps) < 1e-12]
+
+
+def _check_one_build_per_name(store_path, configs: list[dict]) -> None:
+    """A dataset name whose runs trained on different data (an earlier zoo's build and today's) is refused:
+    pooling them would report two behaviour policies as one dataset."""
+    builds: dict = defaultdict(set)
+    for config in configs:
+        if config["data"]:
+            builds[config["dataset"]].add((config["data"].get("zoo_version"), config["data"]["sha256"]))
+    for dataset, found in sorted(builds.items()):
+        if len(found) > 1:
+            versions = ", ".join(f"{'zoo v' + str(v) if v else 'a file'} (sha256 {sha[:12]})" for v, sha in sorted(
+                found, key=str))
+            raise ConfigError(f"{store_path}: the runs on {dataset} trained on {len(found)} different builds of it "
+                              f"({versions}); report them from separate stores")
+
+
+def collect(store_path: str | Path, select: str = "paper") -> Collected:
+    """Every finished run's evaluations, grouped by method and dataset, after lambda selection."""
+    if select not in ("paper", "first-seed"):
+        raise ConfigError(f"unknown lambda selection {select!r}; valid: paper, first-seed")
+    if not Path(store_path).is_file():
+        raise ConfigError(f"{store_path}: no such results store")
+    store = Store(store_path, read_only=True)  # a report never changes the store it reads
+    runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
+    evals = store.evals()
+    store.close()
+    # by_lam[method][dataset][lam] = Cell for that lambda
+    by_lam: dict = defaultdict(lambda: defaultdict(dict))
+    evaluations: dict = {}
+    meta: dict = {}
+    used_runs, used_evals = [], []
+    for row in evals:
+        run = runs.get(row["run_key"])
+        if run is None:
+            continue
+        config = json.loads(run["config"])
+        method = method_name(config)
+        meta[method] = {k: config[k] for k in ("algo", "defense", "training_attack")}
+        used_runs.append({**config, "data": json.loads(run.get("data") or "null")})
+        used_evals.append(row)
+        name = evaluation_name(row["attack"], row["eps"])
+        evaluations[name] = (name, row["attack"], 0.0 if row["attack"] == "clean" else row["eps"])
+        cell = by_lam[method][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
+        cell.scores.setdefault(name, {})[config["seed"]] = row["normalized_mean"]
+        cell.runs[config["seed"]] = {"wall_clock_s": run["wall_clock_s"], "updates_per_s": run["updates_per_s"],
+                                     "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
+    if not by_lam:
+        raise ConfigError(f"{store_path}: no finished runs with evaluations yet")
+    _check_one_build_per_name(store_path, used_runs)
+    order = ["clean", *ATTACKS, WORST]  # the paper's order: random, critic, robust critic, actor
+    ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
+    attacked = [n for n, a, _ in ordered if a != "clean"]
+
+    cells: dict = defaultdict(dict)
+    for method, datasets in by_lam.items():
+        for dataset, lams in datasets.items():
+            def merit(lam):
+                chosen_on = attacked or [n for n, _, _ in ordered]
+                values = [v for n in chosen_on for s, v in lams[lam].scores.get(n, {}).items()
+                          if select == "paper" or s == 0]
+                return np.mean(values) if values else -np.inf
+
+            best = lams[max(lams, key=merit)]
+            if select == "first-seed":
+                best = Cell(best.lam, {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in best.scores.items()},
+                            {s: r for s, r in best.runs.items() if s != 0})
+            cells[method][dataset] = best
+    ordered += _add_worst_case(cells, ordered)
+    algos = list(TITLES)
+    methods = sorted(cells, key=lambda m: (next((i for i, a in enumerate(algos) if TITLES[a] == m.split(" + ")[0]),
+                                                 len(algos)), " + " in m, m))
+    datasets = sorted({d for ds in cells.values() for d in ds})
+    return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
+                     _protocol(used_runs, used_evals, datasets, select))
+
+
+WORST = "worst"  # the per-run lowest score over every attack at one eps (SA-DDPG's "strongest attack")
+
+
+def _add_worst_case(cells: dict, evaluations: list) -> list:
+    """Add, for each eps, the evaluation worst@eps: per run (seed), the lowest score over all the attacks the
+    store has at that eps, for the runs evaluated under every one of them. Returns the new evaluations."""
+    added = []
+    for eps in sorted({e for _, a, e in evaluations if a != "clean"}):
+        names = [n for n, a, e in evaluations if a != "clean" and e == eps]
+        worst_name = evaluation_name(WORST, eps)
+        for by_dataset in cells.values():
+            for cell in by_dataset.values():
+                seeds = set.intersection(*(set(cell.scores.get(n, {})) for n in names))
+                if seeds:
+                    cell.scores[worst_name] = {s: min(cell.scores[n][s] for n in names) for s in sorted(seeds)}
+        if len(names) > 1:
+            added.append((worst_name, WORST, eps))
+    return added
+
+
+def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], select: str) -> dict:
+    """What a reader needs to compare these numbers with another table: training steps, seeds, evaluation
+    episodes, eps and PGD, lambdas and their selection, the datasets' build and the reference scores."""
+    from orad.experiments.spec import canonical_protocol
+
+    attacked = [json.loads(r["protocol"]) for r in evals if r["protocol"] and r["attack"] != "clean"]
+    canonical = [(r["attack"], json.loads(canonical_protocol(r["attack"], r["protocol"]))) for r in evals]
+    divergences: dict = {}  # the actor attack's divergence per algorithm, as stored
+    for config, (attack, settings) in zip(configs, canonical):
+        if attack == "actor":
+            divergences.setdefault(TITLES.get(config["algo"], config["algo"]), set()).add(settings["divergence"])
+    steps: dict = {}
+    for c in configs:
+        steps.setdefault(TITLES.get(c["algo"], c["algo"]), set()).add(c["steps"])
+    def provenance(dataset: str) -> str:
+        records = {json.dumps(c["data"], sort_keys=True) for c in configs if c["dataset"] == dataset and c["data"]}
+        if not records:
+            return "not recorded in the store (orad <= 0.2 did not record it)"
+        parts = []
+        for record in map(json.loads, sorted(records)):
+            origin = (f"built from orad zoo v{record['zoo_version']} (D4RL protocol on gymnasium v5)"
+                      if "zoo_version" in record else "a file")
+            parts.append(f"{origin}, {record['transitions']} transitions, sha256 {record['sha256'][:12]}")
+        return "; ".join(parts)
+
+    return {
+        "training_steps": {k: sorted(steps[k]) for k in sorted(steps, key=lambda t: (
+            list(TITLES.values()).index(t) if t in TITLES.values() else len(TITLES), t))},
+        "seeds": sorted({c["seed"] for c in configs}),
+        "episodes": sorted({r["episodes"] for r in evals}),
+        "eps": sorted({r["eps"] for r in evals if r["attack"] != "clean"}),
+        "pgd_steps": sorted({p.get("pgd_steps") for p in attacked if "pgd_steps" in p}),
+        "step_size": sorted({str(p.get("step_size")) for p in attacked if "step_size" in p}),
+        "actor_attack_divergence": {k: sorted(v) for k, v in divergences.items()},
+        "robust_critic_q_r": sorted({settings["q_r"] for attack, settings in canonical if attack == "robust_critic"}),
+        "lambdas": sorted({c["lam"] for c in configs if c["defense"] != "none"}),
+        "lambda_selection": select,
+        "datasets": {d: provenance(d) for d in datasets},
+        "normalization": "D4RL reference scores (REF_MIN_SCORE / REF_MAX_SCORE of D4RL's v2 datasets)",
+    }
+
+
+def protocol_caption(protocol: dict) -> str:
+    """One sentence stating the protocol, for every table and figure."""
+    if not protocol:
+        return ""
+    steps = "; ".join(f"{k} {'/'.join(f'{s // 1000}k' for s in v)}" for k, v in protocol["training_steps"].items())
+    lams = ", ".join(f"{x:g}" for x in protocol["lambdas"]) or "-"
+    zoo = sorted({v.split(",")[0] for v in protocol["datasets"].values()})
+    divergences = "; ".join(f"{k} {'/'.join(v)}" for k, v in protocol.get("actor_attack_divergence", {}).items())
+    q_r = protocol.get("robust_critic_q_r", [])
+    q_r_text = ("" if not q_r else " Q_R of the robust critic attack: " + ", ".join(
+        "fitted by orad <= 0.2 (its smoothness term was identically 0)" if k == LEGACY_PROTOCOL["robust_critic"]["q_r"]
+        else f"fit {k}" for k in q_r) + ".")
+    return (f"Protocol: training steps {steps} (the paper: 500k); {len(protocol['seeds'])} seed(s) "
+            f"(the paper: 5); {'/'.join(str(e) for e in protocol['episodes'])} evaluation episodes per seed; "
+            f"PGD {'/'.join(str(s) for s in protocol['pgd_steps']) or '-'} steps of "
+            f"{'/'.join(protocol['step_size']) or '-'} at eps {', '.join(f'{e:g}' for e in protocol['eps']) or '-'}; "
+            f"lambda {lams} ({protocol['lambda_selection']} selection); datasets: {'; '.join(zoo)}; "
+            f"normalized with {protocol['normalization']}."
+            + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text)
+
+
+def _profile_matrices(data, methods: list[str]) -> dict:
+    """panel -> method -> (runs, datasets x evaluations) scores for the performance profiles: "clean", and
+    "attacked" (every attack at the table eps, a task each); a method lacking any of them is left out."""
+    matrices: dict = {}
+    for panel, names in {"clean": ["clean"], "attacked": data.attacked_evaluations}.items():
+        for method in methods:
+            parts = [score_matrix(data.cells[method], n, data.datasets) for n in names]
+            if parts and all(p is not None for p in parts):
+                runs = min(p.shape[0] for p in parts)
+                matrices.setdefault(panel, {})[method] = np.concatenate([p[:runs] for p in parts], axis=1)
+    return matrices
+
+
+def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
+    """(seeds, datasets) scores of one method, or None when a dataset lacks this evaluation."""
+    columns = []
+    for dataset in datasets:
+        seeds = cells[dataset].scores.get(evaluation) if dataset in cells else None
+        if not seeds:
+            return None
+        columns.append([seeds[s] for s in sorted(seeds)])
+    runs = min(len(c) for c in columns)
+    if runs == 0:
+        return None
+    return np.array([c[:runs] for c in columns]).T
+
+
+_AGGREGATES: dict = {}
+
+
+def _aggregate(cells: dict, evaluation: str, datasets: list[str], reps: int) -> dict | None:
+    """IQM/mean/median with CIs of one method's scores, or None; memoized (tables and figures share them)."""
+    matrix = score_matrix(cells, evaluation, datasets)
+    if matrix is None:
+        return None
+    key = (matrix.tobytes(), matrix.shape, reps)
+    if key not in _AGGREGATES:
+        estimate = stats.aggregate({"m": matrix}, reps=reps)["m"]
+        _AGGREGATES[key] = {m: e.as_dict() for m, e in estimate.items()} | {"runs": int(matrix.shape[0])}
+    return _AGGREGATES[key]
+
+
+def _rows_table(header: list[str], rows: list[list[str]], markdown: bool, caption: str) -> str:
+    if markdown:
+        lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows]
+        return caption + "\n\n" + "\n".join(lines) + "\n"
+    escape = lambda s: s.replace("%", r"\%").replace("_", r"\_")  # noqa: E731
+    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{l" + "c" * (len(header) - 1) + "}", r"\toprule",
+             " & ".join(escape(h) for h in header) + r" \\", r"\midrule"]
+    lines += [" & ".join(escape(c) for c in r) + r" \\" for r in rows]
+    lines += [r"\bottomrule", r"\end{tabular}", r"\caption{" + escape(caption) + "}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
