@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import cpu_name, flops_per_step, matmul_gflops, measure_d3rlpy, write_section  # noqa: E402
 
 # Gradient steps per timed repeat: a few seconds each on this machine.
-STEPS = {"td3bc": 2000, "cql": 200, "bcq": 200}
+STEPS = {"td3bc": 2000, "cql": 200, "bcq": 200, "iql": 1000}
 # Rows: (label, algorithm, config overrides, compared with d3rlpy). d3rlpy's BCQ has a 256-256 VAE, so the
 # like-for-like comparison is the second BCQ row; the first is BCQ's own 750-750 VAE (orad's default).
 ROWS = [
@@ -33,6 +33,7 @@ ROWS = [
     ("CQL", "cql", {}, True),
     ("BCQ (VAE 750-750, default)", "bcq", {}, False),
     ("BCQ (VAE 256-256, as d3rlpy)", "bcq", {"vae_hidden": (256, 256)}, True),
+    ("IQL", "iql", {}, True),
 ]
 
 
@@ -49,7 +50,7 @@ def measure(name: str, overrides: dict, defense: str, steps: int, repeats: int) 
     mean, std = dataset.observation_stats()
     data = to_transitions(dataset, mean, std)
     algo = get_algorithm(name)
-    config = algo.config_cls(**overrides)
+    config = algo.resolved(algo.config_cls(**overrides), dataset, steps)  # IQL: reward scale, actor decay
     lower, upper = (dataset.observations.min(0) - mean) / std, (dataset.observations.max(0) - mean) / std
     chunk = make_train_chunk(algo, config, make_defense(DefenseConfig(kind=defense), algo, config, lower, upper))
     state = init_state(algo, config, (0,), dataset.obs_dim, dataset.act_dim)
@@ -68,7 +69,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scale", type=float, default=1.0, help="multiply the steps per repeat")
-    parser.add_argument("--algos", default="td3bc,cql,bcq")
+    parser.add_argument("--algos", default="td3bc,cql,bcq,iql")
     parser.add_argument("--no-peer", action="store_true", help="skip d3rlpy")
     parser.add_argument("--no-write", action="store_true", help="print only; do not touch docs/BENCHMARKS.md")
     args = parser.parse_args()

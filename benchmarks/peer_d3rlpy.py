@@ -1,12 +1,13 @@
 """d3rlpy's updates/s on the same data and batch size (run inside .venv-d3rlpy, see benchmarks/README.md).
 
-    --algo td3bc | cql | bcq
+    --algo td3bc | cql | bcq | iql
 
 Prints one JSON line: {"peer": "d3rlpy", "version": ..., "updates_per_s": ...}. The timed part is
 `fit(n_steps=N)` after a warm-up fit, with logging and saving turned off: what a user of d3rlpy gets.
 Settings: batch 256 and Adam 3e-4 as orad's runs; CQL with a fixed conservative weight 5 (alpha_learning_rate
 0: Lagrange off, as orad's default) and 10 sampled actions; BCQ with 10 candidates (as orad; d3rlpy's
-default is 100) and the VAE at d3rlpy's default size. One d3rlpy step updates the critics once.
+default is 100) and the VAE at d3rlpy's default size; IQL with expectile 0.7, weight temperature 3 and
+max weight 100 (as orad). One d3rlpy step updates the critics once.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ def main() -> None:
     parser.add_argument("--data", required=True, help=".npz with observations, actions, rewards, terminals, timeouts")
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--algo", choices=("td3bc", "cql", "bcq"), default="td3bc")
+    parser.add_argument("--algo", choices=("td3bc", "cql", "bcq", "iql"), default="td3bc")
     args = parser.parse_args()
 
     import d3rlpy
@@ -41,6 +42,9 @@ def main() -> None:
     elif args.algo == "cql":
         config = d3rlpy.algos.CQLConfig(batch_size=256, actor_learning_rate=3e-4, critic_learning_rate=3e-4,
                                         conservative_weight=5.0, alpha_learning_rate=0.0, n_action_samples=10)
+    elif args.algo == "iql":
+        config = d3rlpy.algos.IQLConfig(batch_size=256, actor_learning_rate=3e-4, critic_learning_rate=3e-4,
+                                        expectile=0.7, weight_temp=3.0, max_weight=100.0)
     else:
         config = d3rlpy.algos.BCQConfig(batch_size=256, actor_learning_rate=3e-4, critic_learning_rate=3e-4,
                                         imitator_learning_rate=3e-4, n_action_samples=10)

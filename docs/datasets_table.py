@@ -137,6 +137,9 @@ def main() -> int:
         "| normalised (D4RL) | terminal (orad / D4RL) | policy step | policy return | at D4RL's level |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    missing = [n for n in builder.NAMES if n not in args.names]
+    if missing:  # a partial table says what it leaves out
+        lines[3:3] = ["", f"Not in this table: {', '.join(missing)} (`--names` left them out)."]
     for r in rows:
         o, d, b = r["orad"], r["d4rl"], r["behaviour"]
         lines.append(
