@@ -155,7 +155,9 @@ def test_a_vmapped_sweep_trains_seed_and_lambda_mates_as_one_program_with_the_se
     for label, run_dir in runs.items():
         a, b = orad.load_policy(run_dir), orad.load_policy(separate[label])
         for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
-            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-5, err_msg=label)
+            # float rounding of the wider program drifts through training: measured on zoo v2's hopper-medium,
+            # 13 of 65536 actor weights off by up to 5.2e-5 (a wrong seed or lambda gives ~1e-2)
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4, err_msg=label)
     assert not any((store.parent / "runs" / "vmapped").iterdir())  # group checkpoints removed once split
 
 
