@@ -43,7 +43,8 @@ def main() -> int:
     runs = [Path(p) for p in sys.argv[1:]] or sorted(p for p in (ROOT / "zoo-training").iterdir() if p.is_dir())
     rows = [summarize(run) for run in runs]
     lines = [
-        f"Command: `.venv/bin/python benchmarks/zoo_runs.py`; {datetime.date.today()}; read from the runs' logs "
+        f"Command: `.venv/bin/python benchmarks/zoo_runs.py{''.join(' ' + a for a in sys.argv[1:])}`; "
+        f"{datetime.date.today()}; read from the runs' logs "
         f"(this machine: {cpu_name()}; the runs span sessions on Intel and AMD 2-core machines). Time is the sum "
         "of the training loops (gaps between sessions and warm-start refills excluded), one pinned core each, "
         "beside other work on the second core.",

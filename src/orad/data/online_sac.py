@@ -216,6 +216,7 @@ def train_online_sac(config: OnlineSACConfig, out: str | Path, log=print, warm_s
         buffer.load(buffer_file)
         for log_file in ("metrics.jsonl", "snapshots.jsonl"):
             fileio.truncate_jsonl(out / log_file, step)
+        fileio.write_json(out / "config.json", _jsonable(config))  # a resume may raise --total-steps
         log(f"resuming online SAC on {spec.gym_id} from step {step}/{config.total_steps}")
     elif warm_start is not None:
         bundle = Path(warm_start)
