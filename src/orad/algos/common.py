@@ -135,6 +135,25 @@ def twin_td_loss(q: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
     return ((q - target) ** 2).mean(axis=1).sum()
 
 
+def twin_td_step(hidden, state, batch: replay.Transition, target: jnp.ndarray, defense, perturbed):
+    """One step of the twin critics `state.critic` on sum_i E[(Q_i(s, a) - y)^2] plus the critic defense's
+    penalty at the perturbed observations (None: no defense); returns (state with step + 1, critic-step
+    metrics). The step TD3+BC, BCQ and IQL share once they have their targets y."""
+    from orad import defenses
+
+    critic = twin_critics(hidden)
+
+    def loss_fn(params):
+        q_fn = lambda obs, action: critic.apply({"params": params}, obs, action)  # noqa: E731
+        q, penalty = defenses.critic_terms(defense, q_fn, batch.obs, batch.action, perturbed)
+        td = twin_td_loss(q, target)
+        return td + penalty, (td, q[0].mean(), penalty)
+
+    (_, (td, q_mean, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
+    state = state.replace(critic=state.critic.apply(grads), step=state.step + 1)
+    return state, {"critic_loss": td, "q_mean": q_mean, "critic_penalty": penalty}
+
+
 def polyak(online, target, tau: float):
     """target <- tau * online + (1 - tau) * target."""
     return optax.incremental_update(online, target, tau)

@@ -36,7 +36,7 @@ from flax import struct
 
 from orad import defenses, replay
 from orad.algos.common import (Algorithm, Optimized, check_fields, critic_then_actor, first_critic, polyak,
-                               sample_rounds, twin_critics, twin_td_loss)
+                               sample_rounds, twin_critics, twin_td_step)
 from orad.defenses import NO_DEFENSE, Defense
 from orad.errors import ConfigError
 from orad.nets import MLP
@@ -173,18 +173,10 @@ def critic_step(config: IQLConfig, state: IQLState, batch: replay.Transition, ke
     next_v = _value(config, state.value.params, batch.next_obs)
     reward = batch.reward * config.reward_scale
     target = jax.lax.stop_gradient(reward + config.discount * (1.0 - batch.done) * next_v)
-    critic = twin_critics(config.hidden)
     perturbed = defenses.critic_perturbation(defense, state, batch.obs, key)
 
-    def loss_fn(params):
-        q_fn = lambda obs, action: critic.apply({"params": params}, obs, action)  # noqa: E731
-        q, penalty = defenses.critic_terms(defense, q_fn, batch.obs, batch.action, perturbed)
-        td = twin_td_loss(q, target)
-        return td + penalty, (td, q[0].mean(), penalty)
-
-    (_, (td, q_mean, penalty)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.critic.params)
-    state = state.replace(critic=state.critic.apply(grads), step=state.step + 1)
-    return state, {"critic_loss": td, "q_mean": q_mean, "critic_penalty": penalty, "value_loss": v_loss}
+    state, metrics = twin_td_step(config.hidden, state, batch, target, defense, perturbed)
+    return state, {**metrics, "value_loss": v_loss}
 
 
 def actor_step(config: IQLConfig, state: IQLState, batch: replay.Transition, key: jax.Array,
