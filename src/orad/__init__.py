@@ -6,6 +6,8 @@ The Python API mirrors the CLI:
     result = orad.train(orad.TrainConfig(dataset="hopper-standin", steps=10_000, seeds=(0, 1)), out="runs/demo")
     policy = orad.load_policy("runs/demo")          # acts on raw observations
     scores = orad.evaluate(policy, episodes=10)     # raw and D4RL-normalized returns
+    report = orad.attack_policy("policy.onnx", "hopper", dataset="hopper-medium-replay",   # another library's
+                                attacks="clean,random,actor", eps=(0.05, 0.1))             # policy, attacked
 """
 
 __version__ = "0.3.0"
@@ -25,6 +27,7 @@ _EXPORTS = {
     "Dataset": "orad.data.dataset",
     "OradError": "orad.errors",
     "AttackConfig": "orad.attacks",
+    "attack_policy": "orad.robustness",
 }
 
 __all__ = sorted(_EXPORTS)

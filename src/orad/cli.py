@@ -405,69 +405,67 @@ def cmd_eval(args) -> int:
 
 
 def cmd_attack(args) -> int:
-    from orad import fileio
     from orad.attacks import AttackConfig, parse_attacks
-    from orad.envs import get_env
-    from orad.evaluation import evaluate
-    from orad.policy import load_policy
-    from orad.attacks import get_attack
+    from orad.robustness import attack_report, format_report
 
     names = parse_attacks(args.attacks)
     for eps in args.eps:
-        AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size).validate()
-    policy = load_policy(args.run_dir)
-    if args.env and get_env(args.env).name != policy.env.name:
-        raise OradError(f"{args.run_dir} is a {policy.env.gym_id} run, not {get_env(args.env).gym_id}")
-    needs_of = {n: get_attack(n).auxiliary for n in names if n != "clean"}  # the auxiliary model (Q_R) each needs
-    fitted, fit_records = {}, {}  # each auxiliary model fitted once (and cached in RUN_DIR)
-    for needs in {a for a in needs_of.values() if a is not None}:
+        AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size, threat_model=args.threat_model).validate()
+    policy, work_dir, source = _attacked_policy(args)
+    settings = {}
+    for needs in _auxiliaries():  # each auxiliary model's settings from its --PREFIX-FIELD flags (Q_R: --rc-*)
         prefix = needs.flag_prefix + "_"
-        aux_config = _config_from_args(needs.settings(), argparse.Namespace(**{
+        settings[needs.name] = _config_from_args(needs.settings(), argparse.Namespace(**{
             k[len(prefix):]: v for k, v in vars(args).items() if k.startswith(prefix)}))
-        aux_config.validate(policy.env.max_episode_steps)
-        params, info = needs.fit(policy, args.run_dir, aux_config, seed=args.attack_seed, log=_log(args))
-        fitted[needs.name] = (needs.model_fn(aux_config), params)
-        fit_records[f"{needs.name}_fit"] = needs.describe(info, policy.seeds)
-    rows = []
-    log = _log(args)
-    for eps in args.eps:
-        config = AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size,
-                              clip_to_data_range=not args.no_range_clip)
-        for name in names:
-            if name == "clean" and rows and any(r["attack"] == "clean" for r in rows):
-                continue  # clean does not depend on eps
-            result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed, reference=args.ref,
-                              attack=name, attack_config=config, attack_seed=args.attack_seed,
-                              auxiliary=fitted[needs_of[name].name] if needs_of.get(name) else None)
-            row = result.summary()
-            rows.append(row)
-            log(f"{name:>15} eps {row['eps']:<5g} normalized {row['normalized_mean']:7.2f} +- {row['normalized_std']:.2f}")
-    clean = next((r["normalized_mean"] for r in rows if r["attack"] == "clean"), None)
-    for r in rows:
-        r["change_vs_clean"] = (r["normalized_mean"] - clean) / abs(clean) if clean else None
-    report = {"run_dir": args.run_dir, "env": policy.env.name, "episodes": args.episodes, "env_seed": args.env_seed,
-              "attack_seed": args.attack_seed, "pgd_steps": args.steps, "step_size": args.step_size,
-              "reference": args.ref, "results": rows,
-              **fit_records}
-    tag = "_".join(names) + "_eps" + "_".join(f"{e:g}" for e in args.eps)
-    fileio.write_json(Path(args.run_dir).expanduser() / "attacks" / f"{tag}_{args.episodes}ep.json", report)
+    report = attack_report(policy, work_dir, names, tuple(args.eps), steps=args.steps, step_size=args.step_size,
+                           clip_to_data_range=not args.no_range_clip, threat_model=args.threat_model,
+                           episodes=args.episodes, env_seed=args.env_seed, attack_seed=args.attack_seed,
+                           reference=args.ref, auxiliary_settings=settings, log=_log(args), source=source)
     if args.json:
         _print_json(report)
     else:
-        print(f"{policy.env.gym_id}: {args.episodes} episodes x {len(policy.seeds)} seed(s), PGD {args.steps} steps "
-              f"of {args.step_size:g}; normalized against {args.ref}")
-        print(f"{'attack':>15} {'eps':>6} {'return':>9} {'normalized':>11} {'+- std':>7} {'vs clean':>9}")
-        for r in rows:
-            change = f"{100 * r['change_vs_clean']:+.0f}%" if r["change_vs_clean"] is not None else "-"
-            print(f"{r['attack']:>15} {r['eps']:>6g} {r['return_mean']:>9.1f} {r['normalized_mean']:>11.2f} "
-                  f"{r['normalized_std']:>7.2f} {change:>9}")
-        if any(r["attack"] == "actor" for r in rows):
-            print(f"actor attack maximizes: {policy.algo.actor_divergence}")
-        for record_name, record in fit_records.items():  # each auxiliary model's fit, one line per seed
-            for row in record.get("per_seed", []):
-                values = ", ".join(f"{k} {v:.3g}" for k, v in row.items() if k != "seed" and isinstance(v, float))
-                print(f"{record_name} seed {row['seed']}: {values}")
+        print(format_report(report, policy))
     return 0
+
+
+def _attacked_policy(args):
+    """(policy, folder for its Q_R cache and reports, what the report records as its source) of `orad attack`:
+    a run directory, or a policy file from another library."""
+    from orad.envs import get_env
+
+    imported = {"--critic": args.critic, "--dataset": args.dataset, "--obs-stats": args.obs_stats,
+                "--out": args.out, "--policy-input": args.policy_input}
+    if (args.run_dir is None) == (args.policy is None):
+        raise OradError("give a RUN_DIR (a policy orad trained) or --policy FILE.onnx (one from another library)")
+    if args.run_dir is not None:
+        given = [flag for flag, value in imported.items() if value is not None]
+        if given:
+            raise OradError(f"{', '.join(given)} apply to --policy FILE, not to a run directory")
+        from orad.policy import load_policy
+
+        policy = load_policy(args.run_dir)
+        if args.env and get_env(args.env).name != policy.env.name:
+            raise OradError(f"{args.run_dir} is a {policy.env.gym_id} run, not {get_env(args.env).gym_id}")
+        return policy, Path(args.run_dir).expanduser(), {"run_dir": args.run_dir}
+    if args.env is None:
+        raise OradError("--policy needs --env ENV (hopper, halfcheetah or walker2d): the environment it acts in")
+    from orad import external_policy
+
+    spec = get_env(args.env)
+    stats = external_policy.observation_stats(spec, args.dataset, args.obs_stats)
+    policy = external_policy.from_onnx(args.policy, spec, stats, args.critic, args.policy_input or "raw")
+    identity = external_policy.policy_identity(policy, stats)
+    source = {"policy": str(args.policy), "critic": None if args.critic is None else str(args.critic),
+              "policy_input": args.policy_input or "raw", "observation_stats": stats.source,
+              "policy_identity": identity}
+    out = args.out or Path("orad-attacks") / f"{Path(args.policy).stem}-{identity[:8]}"
+    return policy, external_policy.claim_work_dir(out, identity, source), source
+
+
+def _auxiliaries():
+    from orad.attacks import AUXILIARIES
+
+    return AUXILIARIES.values()
 
 
 # ---- parser -------------------------------------------------------------------------------------------
@@ -679,27 +677,52 @@ def _add_eval_command(commands) -> None:
 def _add_attack_command(commands) -> None:
     """`orad attack`: the attacks, the eps-ball and each auxiliary model's settings."""
     from orad.attacks import ATTACKS, AUXILIARIES, REGISTRY
+    from orad.attacks.threat import THREAT_MODELS
 
     attack = commands.add_parser(
-        "attack", help="evaluate a trained run under observation attacks (and eps sweeps)",
-        description="Evaluate a trained run clean and under observation attacks applied at every step: "
+        "attack", help="evaluate a trained policy (an orad run or an ONNX file) under observation attacks",
+        description="Evaluate a policy clean and under observation attacks applied at every step: "
         + "; ".join(f"{a.name}: {a.summary}" for a in REGISTRY.values()) + ". The eps-ball is in normalized "
-        "observation units (raw radius eps * std). Several --eps values give a robustness curve.",
+        "observation units (raw radius eps * std) unless --threat-model says otherwise. Several --eps values give "
+        "a robustness curve. The policy is an orad run directory, or --policy FILE.onnx from another library "
+        "(d3rlpy: algo.save_policy('policy.onnx'); torch: torch.onnx.export) with the observation statistics "
+        "that define the ball from --dataset or --obs-stats; a policy alone gets random, actor, robust critic and "
+        "the zero-order attacks, --critic FILE.onnx adds the critic attacks.",
         epilog="examples:\n  orad attack runs/hop --attacks clean,random,critic,actor --eps 0.05 --episodes 10\n"
-        "  orad attack runs/hop --attacks all --eps 0,0.05,0.1,0.2 --json > curve.json",
+        "  orad attack runs/hop --attacks all --eps 0,0.05,0.1,0.2 --json > curve.json\n"
+        "  orad attack --policy d3rlpy_td3bc.onnx --env hopper --dataset hopper-medium-replay \\\n"
+        "      --attacks clean,random,actor,robust_critic,zero_order_actor --eps 0.05,0.1\n"
+        "  orad attack runs/hop --threat-model gaussian_raw --attacks clean,random --eps 0.05,0.1,0.15",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    attack.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
+    attack.add_argument("run_dir", metavar="RUN_DIR", nargs="?", help="a finished run directory (or give --policy)")
     attack.add_argument("--attacks", default="clean,random,critic,robust_critic,actor",
                         help=f"comma-separated: clean, {', '.join(ATTACKS)}, or 'all'")
     attack.add_argument("--eps", type=_parse_floats, default=(0.05,), help="ball radius, or a list (default: 0.05)")
+    attack.add_argument("--threat-model", choices=tuple(THREAT_MODELS), default="linf",
+                        help="; ".join(f"{k}: {v}" for k, v in THREAT_MODELS.items()) + " (default: linf)")
     attack.add_argument("--steps", type=int, default=5, help="PGD steps (default: 5)")
     attack.add_argument("--step-size", type=float, default=0.01, help="PGD step size (default: 0.01)")
     attack.add_argument("--no-range-clip", action="store_true", help="do not clip s~ to the data's observation range")
     attack.add_argument("--episodes", type=int, default=10, help="episodes per seed (default: 10)")
     attack.add_argument("--env-seed", type=int, default=12345, help="seed of the first episode (default: 12345)")
     attack.add_argument("--attack-seed", type=int, default=0, help="seed of the attacks' randomness (default: 0)")
-    attack.add_argument("--env", default=None, help="refuse the run unless it is for this environment")
+    attack.add_argument("--env", default=None, help="the environment: required with --policy; with RUN_DIR, refuse "
+                        "the run unless it is for this environment")
     attack.add_argument("--ref", choices=("d4rl", "v5"), default="d4rl", help="score reference (default: d4rl)")
+    imported = attack.add_argument_group("a policy from another library")
+    imported.add_argument("--policy", metavar="FILE.onnx", default=None,
+                          help="an ONNX policy: observations in, actions out (PyTorch pickles are refused)")
+    imported.add_argument("--critic", metavar="FILE.onnx", default=None,
+                          help="its critic Q(s, a): inputs (observation, action) or their concatenation")
+    imported.add_argument("--dataset", metavar="NAME_OR_PATH", default=None,
+                          help="the dataset whose observation mean/std define the ball (and min/max the range clip)")
+    imported.add_argument("--obs-stats", metavar="FILE.json", default=None,
+                          help='instead of --dataset: {"mean": [...], "std": [...]} (optional "min", "max")')
+    imported.add_argument("--policy-input", choices=("raw", "normalized"), default=None,
+                          help="what the model takes: raw observations (d3rlpy's export; default) or observations "
+                          "normalized with those statistics (a CORL actor)")
+    imported.add_argument("--out", metavar="DIR", default=None,
+                          help="folder for its Q_R cache and reports (default: orad-attacks/STEM-IDENTITY)")
     for needs in AUXILIARIES.values():  # the settings of each auxiliary model an attack fits (Q_R: --rc-*)
         settings = needs.settings()
         group = attack.add_argument_group(f"{needs.name} model options")

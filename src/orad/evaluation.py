@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad.attacks import AttackConfig, get_attack, make_attack
+from orad.attacks import AttackConfig, get_attack, make_attack, threat
 from orad.envs import make_env
 from orad.errors import ConfigError
 from orad.faults import kill_point
@@ -37,6 +37,7 @@ class EvalResult:
     eps: float = 0.0
     max_perturbation: float = 0.0  # largest |s~ - s|_inf applied, normalized units (checked <= eps)
     divergence: str = ""  # for the actor attack: what it maximized (gaussian_kl or squared_distance)
+    threat_model: str = "linf"  # attacks/threat.py; max_perturbation and eps are in its units
 
     def summary(self) -> dict:
         return {
@@ -51,6 +52,7 @@ class EvalResult:
             "attack": self.attack,
             "eps": self.eps,
             "max_perturbation": self.max_perturbation,
+            "threat_model": self.threat_model,
             **({"divergence": self.divergence} if self.divergence else {}),
             "per_seed": [
                 {"seed": s, "return_mean": float(r.mean()), "normalized_mean": float(n.mean()),
@@ -72,22 +74,26 @@ def action_key(t) -> jax.Array:
 def attacked_actor(policy: Policy, attack: str, config: AttackConfig, attack_seed: int = 0,
                    auxiliary=None):
     """A function (raw obs (S, E, o), t) -> (actions, max perturbation) applying `attack` before the actor
-    ("clean": none). One jitted call per time step: the step's keys are folded in on device, as host-side
+    ("clean": none) in the coordinates of the config's threat model. One jitted call per time step: the step's keys are folded in on device, as host-side
     `fold_in` calls cost about as much as a small batched actor step.
 
     `auxiliary` is (its model function, its params with a leading seed axis) for an attack that needs an
     auxiliary model (the robust critic's Q_R: `orad.attacks.Auxiliary`).
     """
     params = {"actor": policy.actor_params, "critic": policy.critic_params}
+    threat.check(config.threat_model, attack)
+    scale = threat.coordinate_scale(config.threat_model, policy.obs_std)  # z = s_norm * scale: the attack's space
     if attack == "clean":
-        attack_fn = lambda params, obs, key: obs  # noqa: E731
+        attack_fn = lambda params, z, key: z  # noqa: E731
+    elif config.threat_model == "gaussian_raw":
+        attack_fn = threat.gaussian_noise(config.eps)
     else:
         lower, upper = policy.obs_bounds_normalized if config.clip_to_data_range else (None, None)
         needs = get_attack(attack).auxiliary
         model_fn, model_params = auxiliary if auxiliary is not None and needs is not None else (None, None)
-        model = policy.algo.attack_model(policy.algo_config, robust_q=model_fn)
-        attack_fn = make_attack(attack, model, config, jnp.asarray(lower) if lower is not None else None,
-                                jnp.asarray(upper) if upper is not None else None)
+        model = threat.in_coordinates(policy.attack_model(robust_q=model_fn), scale)
+        attack_fn = make_attack(attack, model, config, jnp.asarray(lower * scale) if lower is not None else None,
+                                jnp.asarray(upper * scale) if upper is not None else None)
         if model_params is not None:
             params[needs.name] = model_params
 
@@ -95,10 +101,11 @@ def attacked_actor(policy: Policy, attack: str, config: AttackConfig, attack_see
     def step(params, raw_obs, t):
         obs = (raw_obs - policy.obs_mean) / policy.obs_std
         attack_key = jax.random.fold_in(jax.random.key(attack_seed), t)
-        perturbed = jax.vmap(attack_fn)(params, obs, jax.random.split(attack_key, obs.shape[0]))
-        actions = jax.vmap(policy.act_normalized)(params["actor"], perturbed,
+        z = obs * scale
+        perturbed_z = jax.vmap(attack_fn)(params, z, jax.random.split(attack_key, obs.shape[0]))
+        actions = jax.vmap(policy.act_normalized)(params["actor"], perturbed_z / scale,
                                                   jax.random.split(action_key(t), obs.shape[0]))
-        return actions, jnp.abs(perturbed - obs).max()
+        return actions, jnp.abs(perturbed_z - z).max()
 
     def act(raw_obs: np.ndarray, t: int):
         actions, deviation = jax.device_get(step(params, jnp.asarray(raw_obs), t))
@@ -147,8 +154,9 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
     for row in envs:
         for env in row:
             env.close()
-    if max_perturbation > attack_config.eps + 1e-5:  # the threat model is checked, not assumed
+    ball = attack_config.threat_model not in threat.BALL_FREE
+    if ball and max_perturbation > attack_config.eps + 1e-5:  # the threat model is checked, not assumed
         raise AssertionError(f"attack {attack} left the eps-ball: |s~ - s| = {max_perturbation} > {attack_config.eps}")
     return EvalResult(spec.name, policy.seeds, returns, lengths, normalized_score(spec, returns, reference), reference,
                       attack, attack_config.eps if attack != "clean" else 0.0, max_perturbation,
-                      policy.algo.actor_divergence if attack == "actor" else "")
+                      policy.algo.actor_divergence if attack == "actor" else "", attack_config.threat_model)

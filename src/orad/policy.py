@@ -57,6 +57,10 @@ class Policy:
         """One seed's action on normalized observations, as the policy acts (BCQ samples: hence the key)."""
         return self.algo.act(self.algo_config, params, obs_norm, key)
 
+    def attack_model(self, robust_q=None):
+        """The networks' functions the attacks see (orad.attacks.AttackModel), on normalized observations."""
+        return self.algo.attack_model(self.algo_config, robust_q=robust_q)
+
     def normalize(self, obs):
         return (obs - self.obs_mean) / self.obs_std
 

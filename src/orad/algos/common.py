@@ -45,7 +45,8 @@ class Algorithm:
     deterministic_action: Callable[..., Any]  # (config, actor_params, normalized_obs) -> action; differentiable
     actor_params: Callable[[Any], Any]  # state -> the parameters `act` and `deterministic_action` need
     critic_params: Callable[[Any], Any]  # state -> the parameters `q_value` needs
-    q_value: Callable[..., Any]  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks target
+    q_value: Callable[..., Any] | None  # (config, critic_params, normalized_obs, action) -> Q (B,); what attacks
+    # target (None only for an imported policy without a critic)
     steps_per_update: Callable[[Any], int]  # gradient (critic) steps one `update` call performs
     # (config, actor_params, normalized_obs) -> (mean, log_std) for Gaussian actors; None for deterministic ones
     action_distribution: Callable[..., Any] | None = None
@@ -53,6 +54,7 @@ class Algorithm:
     # (config, dataset, steps) -> config with its "auto" (0) fields filled from the data and the run's length,
     # applied once when training starts (run.json records the result); None: the config is used as given
     resolve_config: Callable[..., Any] | None = None
+    differentiable: bool = True  # False: its functions are host callbacks (an imported black-box policy)
 
     def resolved(self, config, dataset, steps: int):
         return config if self.resolve_config is None else self.resolve_config(config, dataset, steps)
@@ -71,9 +73,9 @@ class Algorithm:
         divergence = None
         if self.action_distribution is not None:
             divergence = gaussian_kl(lambda p, obs: self.action_distribution(config, p, obs))
-        return AttackModel(actor=lambda p, obs: self.deterministic_action(config, p, obs),
-                           q=lambda p, obs, a: self.q_value(config, p, obs, a), robust_q=robust_q,
-                           action_divergence=divergence)
+        q = None if self.q_value is None else (lambda p, obs, a: self.q_value(config, p, obs, a))
+        return AttackModel(actor=lambda p, obs: self.deterministic_action(config, p, obs), q=q, robust_q=robust_q,
+                           action_divergence=divergence, differentiable=self.differentiable)
 
 
 def check_fields(config, unit_interval: tuple[str, ...] = (), zero_means_auto: tuple[str, ...] = ()) -> None:

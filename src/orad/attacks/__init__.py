@@ -10,7 +10,7 @@ vmapped over seeds (params with a leading axis) and jitted. Every attack keeps s
     critic          s~ = argmin_B Q(s, pi(s~))     (first critic)             critic.py
     robust_critic   s~ = argmin_B Q_R(s, pi(s~))   (Q_R: an auxiliary model)  robust_critic.py
     actor           s~ = argmax_B D(pi(.|s), pi(.|s~))   (MAD)                actor.py
-    zero_order_*    the worst of uniform samples of B, by Q or by D (RORL)    zero_order.py
+    zero_order_*    the worst of uniform samples of B, by Q, Q_R or D (RORL)  zero_order.py
 
 BCQ selects actions by a sampled argmax, which has no gradient; its gradient attacks differentiate the
 surrogate pi~(s) = a0 + xi(s, a0), a0 = decoder(s, z = 0). Adding an attack is a new file defining an `Attack`
@@ -27,17 +27,17 @@ from orad.attacks.common import (Attack, AttackConfig, AttackModel, Auxiliary, b
 from orad.attacks.critic import CRITIC
 from orad.attacks.random_noise import RANDOM, RANDOM_UNIFORM
 from orad.attacks.robust_critic import ROBUST_CRITIC
-from orad.attacks.zero_order import ZERO_ORDER_ACTOR, ZERO_ORDER_CRITIC
+from orad.attacks.zero_order import ZERO_ORDER_ACTOR, ZERO_ORDER_CRITIC, ZERO_ORDER_ROBUST_CRITIC
 from orad.errors import ConfigError
 
 REGISTRY: dict[str, Attack] = {a.name: a for a in (RANDOM, RANDOM_UNIFORM, CRITIC, ROBUST_CRITIC, ACTOR,
-                                                   ZERO_ORDER_CRITIC, ZERO_ORDER_ACTOR)}
+                                                   ZERO_ORDER_CRITIC, ZERO_ORDER_ROBUST_CRITIC, ZERO_ORDER_ACTOR)}
 ATTACKS = tuple(REGISTRY)  # the paper's order (random, critic, robust critic, actor), then orad's additions
 TRAINING_ATTACKS = tuple(name for name, attack in REGISTRY.items() if attack.trains_defense)
 AUXILIARIES = {a.auxiliary.name: a.auxiliary for a in REGISTRY.values() if a.auxiliary is not None}
 
 __all__ = ["ATTACKS", "AUXILIARIES", "REGISTRY", "TRAINING_ATTACKS", "Attack", "AttackConfig", "AttackModel",
-           "Auxiliary", "ball_bounds", "gaussian_kl", "get_attack", "make_attack", "parse_attacks", "pgd",
+           "Auxiliary", "ball_bounds", "gaussian_kl", "check_supported", "get_attack", "make_attack", "parse_attacks", "pgd",
            "squared_action_distance"]
 
 
@@ -55,9 +55,25 @@ def make_attack(name: str, model: AttackModel, config: AttackConfig, lower=None,
     parameters under its name (Q_R: "robust_critic")."""
     config.validate()
     attack = get_attack(name)
+    check_supported((name,), model)
     if attack.auxiliary is not None and model.robust_q is None:
         raise ConfigError(f"the {name} attack needs its fitted {attack.auxiliary.name} model (see orad.robust_critic)")
     return attack.build(model, config, lower, upper, sigma_inv=sigma_inv)
+
+
+def check_supported(names, model: AttackModel) -> None:
+    """Refuse, naming what is missing, an attack the policy's model cannot run (before any rollout)."""
+    for name in names:
+        if name == "clean":
+            continue
+        attack = get_attack(name)
+        if attack.needs_critic and model.q is None:
+            raise ConfigError(f"the {name} attack needs the policy's critic Q(s, a), and this policy has none "
+                              "(give --critic FILE.onnx, or q= to orad.attack_policy)")
+        if attack.needs_gradient and not model.differentiable:
+            free = ", ".join(n for n, a in REGISTRY.items() if not a.needs_gradient)
+            raise ConfigError(f"the {name} attack differentiates through the policy, and this policy is a black "
+                              f"box (a numpy callable); attacks that need no gradient: {free}")
 
 
 def parse_attacks(text: str) -> tuple[str, ...]:

@@ -32,8 +32,13 @@ class AttackConfig:
     steps: int = option(5, "PGD steps (for a sampling attack: the rounds of candidates)")
     step_size: float = option(0.01, "PGD step (sign of the gradient times this)")
     clip_to_data_range: bool = option(True, "also keep s~ inside the training data's observation range")
+    threat_model: str = option("linf", "linf (the paper's ball, normalized units), linf_raw (raw units) or "
+                               "gaussian_raw (DMBP's noise eps * N(0, I), raw units); see attacks/threat.py")
 
     def validate(self) -> AttackConfig:
+        from orad.attacks.threat import check
+
+        check(self.threat_model)
         if not np.isfinite(self.eps) or self.eps < 0:
             raise ConfigError(f"--eps must be a non-negative number (got {self.eps})")
         if not isinstance(self.steps, int) or self.steps < 0:
@@ -47,9 +52,11 @@ class AttackModel(NamedTuple):
     """What attacks need of one seed's networks, as pure functions of (params, normalized inputs)."""
 
     actor: Callable[[Any, jnp.ndarray], jnp.ndarray]  # (actor params, obs (B, o)) -> action (B, a)
-    q: Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray]  # (critic params, obs, action) -> Q (B,)
+    q: Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray] | None  # (critic params, obs, action) -> Q (B,); None:
+    # a policy imported without a critic
     robust_q: Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray] | None = None  # Q_R, when fitted
     action_divergence: Callable[[Any, jnp.ndarray, jnp.ndarray], jnp.ndarray] | None = None  # (actor p, s, s~)
+    differentiable: bool = True  # False: a black-box policy (numpy callbacks); only gradient-free attacks
 
 
 # An attack as a pure function: (params {"actor", "critic", and its auxiliary's name}, obs (B, o), key) -> s~
@@ -85,6 +92,7 @@ class Attack:
     trains_defense: bool = True  # needs only the networks, so a defense can be trained against it
     auxiliary: Auxiliary | None = None
     needs_gradient: bool = True  # False: works on policies orad cannot differentiate
+    needs_critic: bool = False  # queries the policy's own Q (an imported policy may come without one)
 
 
 def ball_bounds(obs: jnp.ndarray, eps: float, lower=None, upper=None) -> tuple[jnp.ndarray, jnp.ndarray]:

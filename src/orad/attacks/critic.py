@@ -23,4 +23,4 @@ def lowest_q(q, critic_key: str):
 
 
 CRITIC = Attack("critic", "argmin over the ball of Q(s, pi(s~)), the policy's own first critic",
-                lowest_q(lambda model: model.q, "critic"))
+                lowest_q(lambda model: model.q, "critic"), needs_critic=True)
