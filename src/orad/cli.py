@@ -687,11 +687,11 @@ def _add_attack_command(commands) -> None:
         "a robustness curve. The policy is an orad run directory, or --policy FILE.onnx from another library "
         "(d3rlpy: algo.save_policy('policy.onnx'); torch: torch.onnx.export) with the observation statistics "
         "that define the ball from --dataset or --obs-stats; a policy alone gets random, actor, robust critic and "
-        "the zero-order attacks, --critic FILE.onnx adds the critic attacks.",
+        "the sampling attacks, --critic FILE.onnx adds the attacks on its Q.",
         epilog="examples:\n  orad attack runs/hop --attacks clean,random,critic,actor --eps 0.05 --episodes 10\n"
         "  orad attack runs/hop --attacks all --eps 0,0.05,0.1,0.2 --json > curve.json\n"
         "  orad attack --policy d3rlpy_td3bc.onnx --env hopper --dataset hopper-medium-replay \\\n"
-        "      --attacks clean,random,actor,robust_critic,zero_order_actor --eps 0.05,0.1\n"
+        "      --attacks clean,random,actor,robust_critic --eps 0.05,0.1\n"
         "  orad attack runs/hop --threat-model gaussian_raw --attacks clean,random --eps 0.05,0.1,0.15",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     attack.add_argument("run_dir", metavar="RUN_DIR", nargs="?", help="a finished run directory (or give --policy)")

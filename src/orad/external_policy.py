@@ -5,8 +5,8 @@ Three kinds, by what orad can do with them:
                      (orad.onnx_model), so PGD differentiates through it: every attack
     JAX function     act(obs) -> action (and q(obs, action) -> Q), differentiable: every attack
     numpy callable   a black box (e.g. a torch module's forward): numpy in, numpy out, called from JAX as a host
-                     callback; gradient-free attacks only (random, zero-order, robust critic by sampling)
-With a critic, the attacks that query the policy's own Q (critic, zero_order_critic) run too; without one,
+                     callback; the attacks that need no gradient only (random, the sampling attacks)
+With a critic, the attacks that query the policy's own Q (`Attack.needs_critic`) run too; without one,
 they are refused naming what is missing. Q_R (robust critic) is fitted by orad on the policy's own rollouts,
 so it needs nothing but the policy.
 

@@ -91,9 +91,9 @@ def attack_policy(act, env: str, *, q=None, dataset: str | None = None, obs_stat
     """Attack a policy from another library, as `orad attack --policy` does.
 
     `act`: an ONNX file's path, a JAX function obs (B, o) -> action (B, a) (every attack), or with
-    `black_box=True` a numpy callable, e.g. a torch module's forward (gradient-free attacks: random,
-    zero_order_*); `q(obs, action)` likewise adds the critic attacks. `dataset` (a name or file) or `obs_stats`
-    (JSON) defines the ball; `policy_input` says whether the model takes raw or normalized observations.
+    `black_box=True` a numpy callable, e.g. a torch module's forward (the attacks with `needs_gradient` False:
+    random and the sampling attacks); `q(obs, action)` likewise adds the attacks on Q. `dataset` (a name or
+    file) or `obs_stats` (JSON) defines the ball; `policy_input` says whether the model takes raw or normalized observations.
     `options` are attack_report's (episodes, steps, step_size, threat_model, ...). Returns the report dict; Q_R and
     the report are kept in `out` (default orad-attacks/NAME-IDENTITY)."""
     from orad import external_policy

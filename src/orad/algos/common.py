@@ -140,7 +140,7 @@ def twin_td_loss(q: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:
 def twin_td_step(hidden, state, batch: replay.Transition, target: jnp.ndarray, defense, perturbed):
     """One step of the twin critics `state.critic` on sum_i E[(Q_i(s, a) - y)^2] plus the critic defense's
     penalty at the perturbed observations (None: no defense); returns (state with step + 1, critic-step
-    metrics). The step TD3+BC, BCQ and IQL share once they have their targets y."""
+    metrics). The step the twin-critic algorithms share once they have their targets y."""
     from orad import defenses
 
     critic = twin_critics(hidden)
