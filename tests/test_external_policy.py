@@ -228,3 +228,21 @@ def test_arbitrary_bytes_never_crash_the_loader(tmp_path, data):
     path.write_bytes(data)
     with pytest.raises(OradError):
         onnx_model.load(path, (11,), 3)
+
+
+def test_nan_actions_during_a_rollout_stop_the_evaluation(stats):
+    """A policy that is finite on the probe but NaN on states the rollout meets: an error, no scores."""
+    import dataclasses
+
+    from orad.errors import PolicyError
+
+    height = float(np.median(stats.probe[:, 0]))
+
+    def fragile(obs):  # NaN below the probe's median height: never on the (filtered) probe, soon in a rollout
+        return jnp.where(obs[..., :1] < height, jnp.nan, jnp.tanh(obs[..., :3]))
+
+    probe = stats.probe[stats.probe[:, 0] >= height]
+    policy = external_policy.from_functions(fragile, "hopper", dataclasses.replace(stats, probe=probe),
+                                            title="fragile")
+    with pytest.raises(PolicyError, match="NaN or infinite at step"):
+        evaluate(policy, episodes=1)

@@ -17,5 +17,9 @@ class ConfigError(OradError):
     """A config value (CLI option or config object field) that is out of range or unknown."""
 
 
+class PolicyError(OradError):
+    """A policy whose outputs are unusable: the wrong size for the environment, NaN or infinite."""
+
+
 class RunDirError(OradError):
     """A run directory that is missing, incomplete, or holds a different run."""

@@ -17,7 +17,7 @@ import numpy as np
 
 from orad.attacks import AttackConfig, get_attack, make_attack, threat
 from orad.envs import make_env
-from orad.errors import ConfigError
+from orad.errors import ConfigError, PolicyError
 from orad.faults import kill_point
 from orad.policy import Policy
 from orad.scores import normalized_score, reference_returns
@@ -142,6 +142,10 @@ def evaluate(policy: Policy, episodes: int = 10, env_seed: int = DEFAULT_ENV_SEE
         kill_point("evaluation.step")
         actions, deviation = act(obs, t)  # finished episodes keep their last obs: fixed shapes, one compile
         max_perturbation = max(max_perturbation, deviation)
+        if not np.isfinite(actions[alive]).all():  # MuJoCo would step on NaN and return garbage returns
+            s, e = np.argwhere(~np.isfinite(actions).all(-1) & alive)[0]
+            raise PolicyError(f"the policy's action is NaN or infinite at step {t} of episode {e} (seed index {s}, "
+                              f"attack {attack}); no scores are reported")
         for s, e in zip(*np.nonzero(alive)):
             next_obs, reward, terminated, truncated, _ = envs[s][e].step(actions[s, e])
             obs[s, e] = next_obs

@@ -36,14 +36,14 @@ import numpy as np
 
 from orad.algos.common import Algorithm
 from orad.envs import EnvSpec, get_env
-from orad.errors import ConfigError, OradError
+from orad.errors import ConfigError, OradError, PolicyError
 from orad.policy import Policy
 
 POLICY_INPUTS = ("raw", "normalized")
 PROBE_ROWS = 1000
 
 
-class ExternalPolicyError(OradError):
+class ExternalPolicyError(PolicyError):
     """An imported policy that does not fit the environment or misbehaves on the probe."""
 
 
