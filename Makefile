@@ -43,7 +43,7 @@ bench: $(STAMP) peer-venv
 peer-venv: .venv-d3rlpy/.installed
 .venv-d3rlpy/.installed:
 	test -x .venv-d3rlpy/bin/python || $(PYTHON) -m venv .venv-d3rlpy
-	.venv-d3rlpy/bin/python -m pip install --quiet torch==2.13.0 d3rlpy==2.8.1
+	.venv-d3rlpy/bin/python -m pip install --quiet torch==2.13.0 d3rlpy==2.8.1 onnx==1.23.2 onnxscript==0.7.2
 	touch $@
 
 # Refresh the pins after changing dependencies in pyproject.toml.
