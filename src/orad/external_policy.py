@@ -135,9 +135,7 @@ def from_onnx(policy_file: str | os.PathLike, env: str | EnvSpec, stats: Observa
         try:
             critic = onnx_model.load(critic_file, (spec.obs_dim, spec.act_dim), 1, role="critic")
             q = critic.fn
-        except onnx_model.ModelFileError as err:
-            if "input(s)" not in str(err):
-                raise
+        except onnx_model.InputCountError:  # one input: observation and action concatenated
             joined = onnx_model.load(critic_file, (spec.obs_dim + spec.act_dim,), 1, role="critic")
             q = lambda obs, action: joined.fn(jnp.concatenate([obs, action], -1))  # noqa: E731
     return from_functions(actor.fn, spec, stats, q, policy_input=policy_input, title=Path(policy_file).name)

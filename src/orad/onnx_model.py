@@ -38,6 +38,10 @@ class ModelFileError(OradError):
     """A model file orad cannot or will not run."""
 
 
+class InputCountError(ModelFileError):
+    """A model with another number of inputs than the caller's (a critic may take (s, a) or their concatenation)."""
+
+
 @dataclass(frozen=True)
 class OnnxFunction:
     """A loaded model: `fn(*inputs)` maps batches (B, d_i) to the first output, reshaped to (B, -1)."""
@@ -73,7 +77,7 @@ def load(path: str | os.PathLike, input_sizes: tuple[int, ...], output_size: int
     initializers = {t.name for t in model.graph.initializer}
     inputs = [i for i in model.graph.input if i.name not in initializers]  # old exporters list weights as inputs
     if len(inputs) != len(input_sizes):
-        raise ModelFileError(f"--{role} {path}: the model takes {len(inputs)} input(s) "
+        raise InputCountError(f"--{role} {path}: the model takes {len(inputs)} input(s) "
                              f"({', '.join(i.name for i in inputs)}); a {role} here takes {len(input_sizes)}")
     for value, size in zip(inputs, input_sizes):
         dims = [d.dim_value if d.HasField("dim_value") else None for d in value.type.tensor_type.shape.dim]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from orad import fileio
-from orad.attacks import AttackConfig, check_supported, get_attack
+from orad.attacks import AttackConfig, check_supported, get_attack, threat
 from orad.evaluation import DEFAULT_ENV_SEED, evaluate
 from orad.policy import Policy
 
@@ -27,8 +27,6 @@ def attack_report(policy: Policy, work_dir: str | Path, attacks: tuple[str, ...]
     otherwise); `source` is recorded at the top of the report (what was attacked)."""
     configs = [AttackConfig(eps=eps, steps=steps, step_size=step_size, clip_to_data_range=clip_to_data_range,
                             threat_model=threat_model).validate() for eps in eps_values]
-    from orad.attacks import threat
-
     for name in attacks:
         threat.check(threat_model, name)
     check_supported(attacks, policy.attack_model())  # before any rollout or fit: name what the policy lacks
