@@ -8,12 +8,17 @@ environment steps at its `steps_per_s`), so the gaps between sessions and warm-s
 (a loop paused mid-way, slower than a fifth of the run's median rate, counts at the median rate);
 each run was pinned to one core with single-threaded XLA. The snapshot returns are the 5-episode stochastic
 scores the run logs every 10k steps (the zoo's 100-episode scores are in src/orad/zoo/manifest.json).
+
+A run directory does not outlive its session, so rows of runs not given on this command line are kept from the
+section as it stands, and marked as measured earlier (a run's bundle in git history holds its logs only up to
+that bundle's checkpoint).
 """
 
 from __future__ import annotations
 
 import datetime
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -39,9 +44,26 @@ def summarize(run: Path) -> dict:
             "last": snapshots[-1] if snapshots else None, "best": best}
 
 
+SECTION = ROOT / "docs" / "BENCHMARKS.md"
+
+
+def earlier_rows(names: set[str]) -> list[str]:
+    """Table rows of the current zoo-runs section for runs other than `names` (first cell = run name)."""
+    text = SECTION.read_text() if SECTION.exists() else ""
+    match = re.search(r"<!-- begin zoo-runs -->(.*?)<!-- end zoo-runs -->", text, re.S)
+    rows = []
+    for line in (match.group(1) if match else "").splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("| ") and cells[0] not in ("run", *names) and not cells[0].startswith("-"):
+            name = cells[0] if cells[0].endswith("(earlier)") else cells[0] + " (earlier)"
+            rows.append("| " + " | ".join([name, *cells[1:]]) + " |")
+    return rows
+
+
 def main() -> int:
     runs = [Path(p) for p in sys.argv[1:]] or sorted(p for p in (ROOT / "zoo-training").iterdir() if p.is_dir())
     rows = [summarize(run) for run in runs]
+    kept = earlier_rows({r["run"] for r in rows} | {r["run"] + " (earlier)" for r in rows})
     lines = [
         f"Command: `.venv/bin/python benchmarks/zoo_runs.py{''.join(' ' + a for a in sys.argv[1:])}`; "
         f"{datetime.date.today()}; read from the runs' logs "
@@ -57,7 +79,12 @@ def main() -> int:
         best = f"{r['best']['return_mean']:.0f} @ {r['best']['step'] // 1000}k" if r["best"] else "-"
         lines.append(f"| {r['run']} | {r['env']} | {r['seed']} | {r['steps']:,} ({r['total_steps']:,}) | "
                      f"{r['core_hours']:.1f} | {r['steps_per_s']:.0f} | {last} | {best} |")
-    write_section(ROOT / "docs" / "BENCHMARKS.md", "zoo-runs", "Zoo runs (`orad zoo train ENV`): CPU time",
+    lines += kept
+    total = sum(r["core_hours"] for r in rows) + sum(float(k.split("|")[5]) for k in kept)
+    lines += ["", f"Total: {total:.1f} core-hours for the runs above (zoo v2's three behaviour policies)."]
+    if kept:
+        lines += ["", "Rows marked (earlier) were read from run directories of an earlier session, kept as they stood."]
+    write_section(SECTION, "zoo-runs", "Zoo runs (`orad zoo train ENV`): CPU time",
                   "\n".join(lines))
     print("\n".join(lines))
     return 0
