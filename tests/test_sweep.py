@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -144,7 +145,8 @@ def test_a_vmapped_sweep_trains_seed_and_lambda_mates_as_one_program_with_the_se
 
     spec, local = local_store
     store = tmp_path / "vmapped" / "results.sqlite"
-    done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "1", "--vmap", "4", "--json", timeout=600)
+    done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "1", "--vmap", "4", "--json",
+                   "--log", "csv,wandb", timeout=600, env={"WANDB_MODE": "offline", "WANDB_SILENT": "true"})
     assert done.returncode == 0 and json.loads(done.stdout)["done"] == 4, done.stderr
     with sqlite3.connect(store) as db:
         runs = dict(db.execute("SELECT label, run_dir FROM runs").fetchall())
@@ -159,6 +161,22 @@ def test_a_vmapped_sweep_trains_seed_and_lambda_mates_as_one_program_with_the_se
             # 13 of 65536 actor weights off by up to 5.2e-5 (a wrong seed or lambda gives ~1e-2)
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-4, err_msg=label)
     assert not any((store.parent / "runs" / "vmapped").iterdir())  # group checkpoints removed once split
+
+    # --log: each member's records went to its own run directory's trackers; W&B groups them under the spec.
+    from test_workflow import _csv, _expected, _wandb_runs
+
+    for label, run_dir in runs.items():
+        run = Path(run_dir)
+        (folder,) = (run / "csv").iterdir()
+        seed = int(folder.name.split("_")[1])
+        shown, expected = _csv(folder), _expected(run, seed)
+        assert set(expected) <= set(shown), label
+        for tag, points in expected.items():
+            assert [s for s, _ in shown[tag]] == [s for s, _ in points], (label, tag)
+            np.testing.assert_allclose([v for _, v in shown[tag]], [v for _, v in points], rtol=1e-6)
+        assert [s for s, _ in shown["eval/clean/normalized"]] == [200] and "eval/random@0.05/return" in shown
+        (wandb_run,) = _wandb_runs(run).values()
+        assert wandb_run["group"] == "tiny"
 
 
 def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):

@@ -8,6 +8,7 @@ The Python API mirrors the CLI:
     scores = orad.evaluate(policy, episodes=10)     # raw and D4RL-normalized returns
     report = orad.attack_policy("policy.onnx", "hopper", dataset="hopper-medium-replay",   # another library's
                                 attacks="clean,random,actor", eps=(0.05, 0.1))             # policy, attacked
+    orad.export("runs/demo", "onnx", critic=True)   # runs/demo/export/policy.onnx, critic.onnx, obs_stats.json
 """
 
 __version__ = "0.3.0"
@@ -28,6 +29,8 @@ _EXPORTS = {
     "OradError": "orad.errors",
     "AttackConfig": "orad.attacks",
     "attack_policy": "orad.robustness",
+    "TrackingConfig": "orad.tracking",
+    "export": "orad.export",
 }
 
 __all__ = sorted(_EXPORTS)

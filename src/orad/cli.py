@@ -313,10 +313,39 @@ def cmd_zoo_list(args) -> int:
 
 # ---- train / eval -------------------------------------------------------------------------------------
 
+def _merge_config_file(args) -> str:
+    """Fill the options not given on the command line from --config FILE; returns the file's format."""
+    from orad import config_file
+    from orad.errors import ConfigError
+
+    if args.config is None:
+        return "toml"
+    options = config_file.train_options(args.config)
+    if args.seed is not None or args.seeds is not None:  # --seed/--seeds on the command line replace the file's
+        options.pop("seed", None), options.pop("seeds", None)
+    algo = args.algo or options.get("algo", "td3bc")
+    for dest, value in options.items():
+        if dest.startswith("algo."):
+            owner, name = dest.split(".")[1:]
+            if owner != algo:
+                raise ConfigError(f"--config {args.config}: [{owner}] holds {owner}'s hyperparameters, but --algo {algo}")
+            if getattr(args, "algo_" + name, None) is not None:  # the short flag given on the command line wins
+                continue
+        if getattr(args, dest, None) is None:
+            setattr(args, dest, value)
+    return config_file.file_format(args.config)
+
+
 def cmd_train(args) -> int:
     from orad.algos import get_algorithm
     from orad.defenses import DefenseConfig
+    from orad.errors import ConfigError
     from orad.training import TrainConfig, train
+
+    config_format = _merge_config_file(args)
+    if args.out is None:
+        raise ConfigError("--out RUN_DIR is required (or `out = \"...\"` in the --config file)")
+    tracking = _tracking_from_args(args)
 
     algo = get_algorithm(args.algo if args.algo is not None else "td3bc")
     algo_config = _algorithm_config_from_args(algo, args)
@@ -325,8 +354,6 @@ def cmd_train(args) -> int:
         given = [f.name for f in dataclasses.fields(DefenseConfig)
                  if f.name != "kind" and getattr(args, "defense_" + f.name) is not None]
         if given:
-            from orad.errors import ConfigError
-
             raise ConfigError(f"{', '.join(DEFENSE_FLAGS[n] for n in given)} only appl"
                               f"{'ies' if len(given) == 1 else 'y'} with --defense critic or --defense actor")
     seeds = args.seeds if args.seeds is not None else ((args.seed,) if args.seed is not None else None)
@@ -336,7 +363,8 @@ def cmd_train(args) -> int:
     config = _config_from_args(TrainConfig, args, **overrides)
     from orad.algos.common import UPDATE_METRICS
 
-    result = train(config, args.out, progress=not args.no_progress, log=_log(args))
+    result = train(config, args.out, progress=not args.no_progress, log=_log(args), tracking=tracking,
+                   config_format=config_format)
     summary = {"run_dir": str(result.run_dir), "algo": algo.name, "defense": dataclasses.asdict(defense),
                "steps": result.steps, "seeds": list(result.seeds), "wall_clock_s": result.wall_clock_s,
                "updates_per_s": result.updates_per_s, "resumed_from": result.resumed_from,
@@ -364,8 +392,9 @@ def cmd_sweep(args) -> int:
 
         raise ConfigError(f"--workers must be a positive integer (got {args.workers})")
     store = Path(args.store) if args.store else Path("runs") / "sweeps" / spec.name / "results.sqlite"
+    tracking = _tracking_from_args(args, group=spec.name)
     counts = run_sweep(spec, store, workers=args.workers, log=_log(args), backend=args.backend, address=args.address,
-                       vmap=args.vmap)
+                       vmap=args.vmap, tracking=tracking)
     if args.json:
         _print_json({"spec": spec.name, "store": str(store), **counts})
     else:
@@ -388,9 +417,11 @@ def cmd_eval(args) -> int:
     from orad.evaluation import evaluate
     from orad.policy import load_policy
 
+    tracking = _tracking_from_args(args)
     policy = load_policy(args.run_dir)
     result = evaluate(policy, episodes=args.episodes, env_seed=args.env_seed, reference=args.ref)
     summary = {**result.summary(), "run_dir": args.run_dir, "env_seed": args.env_seed}
+    _log_evaluations(tracking, args.run_dir, [summary])
     fileio.write_json(Path(args.run_dir).expanduser() / f"eval_{args.episodes}ep_seed{args.env_seed}.json", summary)
     if args.json:
         _print_json(summary)
@@ -411,6 +442,9 @@ def cmd_attack(args) -> int:
     names = parse_attacks(args.attacks)
     for eps in args.eps:
         AttackConfig(eps=eps, steps=args.steps, step_size=args.step_size, threat_model=args.threat_model).validate()
+    tracking = _tracking_from_args(args)
+    if tracking.active and args.run_dir is None:
+        raise OradError("--log records the scores in an orad run's trackers: it needs a RUN_DIR, not --policy")
     policy, work_dir, source = _attacked_policy(args)
     settings = {}
     for needs in _auxiliaries():  # each auxiliary model's settings from its --PREFIX-FIELD flags (Q_R: --rc-*)
@@ -421,11 +455,25 @@ def cmd_attack(args) -> int:
                            clip_to_data_range=not args.no_range_clip, threat_model=args.threat_model,
                            episodes=args.episodes, env_seed=args.env_seed, attack_seed=args.attack_seed,
                            reference=args.ref, auxiliary_settings=settings, log=_log(args), source=source)
+    if tracking.active:
+        _log_evaluations(tracking, args.run_dir, report["results"])
     if args.json:
         _print_json(report)
     else:
         print(format_report(report, policy))
     return 0
+
+
+def _log_evaluations(tracking, run_dir: str, summaries: list[dict]) -> None:
+    """Scores of a run's evaluations into its trackers, at the step the run trained to."""
+    if not tracking.active:
+        return
+    from orad.rundir import RunDir
+    from orad.tracking import log_evaluations
+
+    run = RunDir.at(run_dir)
+    log_evaluations(tracking, run.path, summaries, int(run.read_json(run.result_file)["steps"]),
+                    run.read_json(run.run_file)["identity"])
 
 
 def _attacked_policy(args):
@@ -489,7 +537,51 @@ def build_parser() -> argparse.ArgumentParser:
     _add_report_command(commands)
     _add_eval_command(commands)
     _add_attack_command(commands)
+    _add_export_command(commands)
     return parser
+
+
+def cmd_export(args) -> int:
+    from orad.export import export
+
+    summary = export(args.run_dir, args.format, out=args.out, critic=args.critic, seed=args.seed)
+    if args.json:
+        _print_json(summary)
+        return 0
+    for role, path in summary["files"].items():
+        print(f"{role:>10}: {path}")
+    if summary["format"] == "onnx":
+        errors = ", ".join(f"{k} {v:.2g}" for k, v in summary["max_abs_error"].items())
+        print(f"read back with orad's ONNX runtime on {summary['checked_rows']} observations: largest difference "
+              f"from orad's own {errors}" + (" (Q: relative)" if "critic" in summary["max_abs_error"] else ""))
+        if summary["frozen_latents"]:
+            print("note: BCQ's latents are drawn once (from the seed) and shared by every state in the file")
+        files = summary["files"]
+        critic = f" --critic {files['critic']}" if "critic" in files else ""
+        print(f"attack it again from the file:\n  orad attack --policy {files['policy']}{critic} --env "
+              f"{summary['env']} --obs-stats {files['obs_stats']} --out RUN_DIR")
+    return 0
+
+
+def _add_export_command(commands) -> None:
+    """`orad export`."""
+    from orad.export import FORMATS
+
+    export = commands.add_parser(
+        "export", help="write a trained policy as ONNX (for any runtime) or as plain NumPy weights",
+        description="Export the policy of a finished run. ONNX: a self-contained model per file (raw observations "
+        "in, actions out, the data's normalisation inside; with --critic Q1 as a second file), checked against "
+        "orad's own actions before it is kept, plus obs_stats.json for `orad attack --policy`. npz: every seed's "
+        "weights and the observation statistics in a documented layout (see README, 'Exporting a policy').",
+        epilog="examples:\n  orad export runs/demo --format onnx --critic\n  orad export runs/demo --format npz --out "
+        "/tmp/demo-weights", formatter_class=argparse.RawDescriptionHelpFormatter)
+    export.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
+    export.add_argument("--format", default="onnx", choices=FORMATS, help="onnx or npz (default: onnx)")
+    export.add_argument("--out", default=None, metavar="DIR", help="folder to write into (default: RUN_DIR/export)")
+    export.add_argument("--critic", action="store_true", help="ONNX: also export the first critic, Q1(s, a)")
+    export.add_argument("--seed", type=int, default=None, help="ONNX: which of the run's seeds (default: its first)")
+    export.add_argument("--json", action="store_true", help="print what was written as JSON")
+    export.set_defaults(func=cmd_export)
 
 
 def _add_data_commands(commands) -> None:
@@ -572,6 +664,23 @@ def _add_zoo_commands(commands) -> None:
     sub.set_defaults(func=cmd_zoo_export)
 
 
+def _add_tracking_options(parser) -> None:
+    from orad.tracking import KINDS
+
+    parser.add_argument("--log", default=None, metavar="TRACKERS",
+                        help=f"also send metrics and scores to these trackers, comma-separated: {', '.join(KINDS)} "
+                        "(TensorBoard and CSV files in the run directory, W&B runs: WANDB_MODE=offline needs no "
+                        "account); none by default")
+    parser.add_argument("--wandb-project", default=None, metavar="NAME", help="W&B project (default: orad)")
+
+
+def _tracking_from_args(args, group: str = ""):
+    from orad.tracking import TrackingConfig, parse_kinds
+
+    kinds = args.log if isinstance(args.log, tuple) else parse_kinds(args.log or "")
+    return TrackingConfig(kinds=kinds, project=args.wandb_project or "orad", group=group).validate()
+
+
 def _add_train_command(commands) -> None:
     """`orad train`: the run, its defense and every algorithm's hyperparameters."""
     from orad.defenses import DefenseConfig
@@ -583,7 +692,12 @@ def _add_train_command(commands) -> None:
         "several seeds train side by side as one vmapped program.",
         epilog=EPILOG_TRAIN, formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    train.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created; reused to resume)")
+    train.add_argument("--out", default=None, metavar="RUN_DIR",
+                       help="run directory (created; reused to resume); required unless the --config file has `out`")
+    train.add_argument("--config", default=None, metavar="FILE",
+                       help="a TOML or YAML file of these options (keys: the long options, '_' for '-'; sections "
+                       "[defense] and [ALGO]); flags given here override it. A run's own RUN/config.toml works too")
+    _add_tracking_options(train)
     _add_dataclass_options(train, TrainConfig, skip=("seeds", "algo_config", "defense"))
     train.add_argument("--seed", type=int, default=None, help="a single seed (default: 0)")
     train.add_argument("--seeds", type=_parse_int_tuple, default=None, metavar="S1,S2,...",
@@ -602,15 +716,15 @@ def _add_sweep_command(commands) -> None:
     """`orad sweep`."""
     sweep = commands.add_parser(
         "sweep", help="run a grid of training runs and evaluations into a results store (resumable)",
-        description="Expand an experiment spec (a TOML file, or a preset: paper, quick, smoke) into its training "
-        "runs, train and evaluate each with one pinned worker process per core, and record everything in a "
+        description="Expand an experiment spec (a TOML file, or a preset: paper, paper-cpu, quick, smoke) into its "
+        "training runs, train and evaluate each with one pinned worker process per core, and record everything in a "
         "SQLite results store. Killing the sweep loses at most the runs in flight; the same command again "
         "resumes and skips finished runs.",
         epilog="examples:\n  orad sweep smoke\n  orad sweep my_grid.toml --store runs/grid/results.sqlite --workers 2\n"
         "  orad sweep paper --workers 1 --vmap 25      # on one GPU: seeds x lambdas as 25-wide programs",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sweep.add_argument("spec", help="a spec file (.toml) or a preset name (paper, quick, smoke)")
+    sweep.add_argument("spec", help="a spec file (.toml) or a preset name (paper, paper-cpu, quick, smoke)")
     sweep.add_argument("--store", default=None, help="results store (default: runs/sweeps/NAME/results.sqlite); "
                        "run directories go into runs/ beside it")
     sweep.add_argument("--workers", type=int, default=None, help="worker processes, one per core (default: all cores)")
@@ -622,6 +736,7 @@ def _add_sweep_command(commands) -> None:
                        help="train up to N runs that differ only in seed and lambda as one vmapped program, then "
                        "evaluate each (the GPU path: a wide program fills the device; on a CPU it is not faster). "
                        "Numbers equal separate runs' up to float rounding (default: 1, every run alone)")
+    _add_tracking_options(sweep)
     sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     sweep.set_defaults(func=cmd_sweep)
@@ -670,6 +785,7 @@ def _add_eval_command(commands) -> None:
     evaluation.add_argument("--ref", choices=("d4rl", "v5"), default="d4rl",
                             help="score reference: D4RL's constants (default, comparable with the paper) or the "
                             "zoo's own gymnasium v5 random/expert returns")
+    _add_tracking_options(evaluation)
     evaluation.add_argument("--json", action="store_true", help="print machine-readable JSON")
     evaluation.set_defaults(func=cmd_eval)
 
@@ -732,6 +848,7 @@ def _add_attack_command(commands) -> None:
                 group.add_argument(f"--{needs.flag_prefix}-{field.name.replace('_', '-')}",
                                    dest=f"{needs.flag_prefix}_{field.name}", type=kind, default=None,
                                    help=f"{field.metadata['help']} (default: {field.default})")
+    _add_tracking_options(attack)
     attack.add_argument("--json", action="store_true", help="print machine-readable JSON")
     attack.add_argument("--quiet", action="store_true", help="no log lines on stderr")
     attack.set_defaults(func=cmd_attack)

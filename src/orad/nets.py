@@ -46,6 +46,16 @@ class _QNetwork(nn.Module):
         return MLP(self.hidden, 1)(jnp.concatenate([obs, action], axis=-1))[..., 0]
 
 
+def ensemble_member(hidden: Sequence[int], ensemble_params, index: int, obs: jnp.ndarray,
+                    action: jnp.ndarray) -> jnp.ndarray:
+    """Q_index(s, a) (B,) of a CriticEnsemble's parameters, applied as one plain Q network (its slice of the
+    ensemble's parameters): no nn.vmap, so exporters that trace Flax layers one by one (jax2onnx) see it too."""
+    import jax
+
+    params = jax.tree.map(lambda p: p[index], ensemble_params["Vmap_QNetwork_0"])
+    return _QNetwork(hidden).apply({"params": params}, obs, action)
+
+
 class CriticEnsemble(nn.Module):
     """`num` independent Q networks; (obs (B, o), action (B, a)) -> Q values (num, B)."""
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import warnings
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +33,10 @@ from orad.errors import OradError
 EXPORT_HINT = ("export an ONNX file instead: d3rlpy: `algo.save_policy('policy.onnx')`; a torch module: "
                "`torch.onnx.export(module, example_input, 'policy.onnx', dynamo=False)`")
 _PICKLE_SUFFIXES = (".pt", ".pth", ".d3", ".pkl", ".pickle", ".ckpt", ".bin")
+
+# ONNX writes shapes and indices as int64; JAX (x64 off, as orad runs it) holds them as int32, which is exact
+# for any shape an MLP has. The warning JAX prints for each such cast says nothing a user can act on.
+warnings.filterwarnings("ignore", message="Explicitly requested dtype int64", category=UserWarning)
 
 
 class ModelFileError(OradError):
@@ -85,7 +90,13 @@ def load(path: str | os.PathLike, input_sizes: tuple[int, ...], output_size: int
             shown = "x".join("?" if d is None else str(d) for d in dims)
             raise ModelFileError(f"--{role} {path}: input {value.name!r} has shape [{shown}]; expected "
                                  f"[batch x {size}] (batch free or 1) for this environment")
-    from jaxonnxruntime import call_onnx
+    from jaxonnxruntime import call_onnx, config as jaxort_config
+
+    # Shape inputs computed inside the graph (Shape -> Concat -> Reshape, as jax2onnx and torch's dynamic-batch
+    # exports write them) are accepted: every call below traces the model on one row of fixed shape (1, d), so
+    # the shapes the graph computes are the same on every call.
+    jaxort_config.update("jaxort_only_allow_initializers_as_static_args", False)
+    _repair_clip()
 
     examples = [np.zeros((1, size), np.float32) for size in input_sizes]
     try:
@@ -107,6 +118,18 @@ def load(path: str | os.PathLike, input_sizes: tuple[int, ...], output_size: int
     return OnnxFunction(path, hashlib.sha256(data).hexdigest(), tuple(input_sizes), int(np.prod(out.shape[1:])), fn)
 
 
+def _repair_clip() -> None:
+    """jaxonnxruntime 0.3.0 (the latest) runs ONNX Clip as jnp.clip(a_min=, a_max=), keywords JAX 0.10 removed:
+    every model with a Clip (torch.clamp, BCQ's perturbation) would fail. Its handler looks the function up in
+    its module at each call, so replacing it there repairs the operator with ONNX's semantics unchanged."""
+    from jaxonnxruntime.onnx_ops import clip
+
+    def onnx_clip(data, amin=None, amax=None):
+        return data if amin is None and amax is None else jnp.clip(data, min=amin, max=amax)
+
+    clip.onnx_clip = jax.jit(onnx_clip)
+
+
 def _refuse_pickles(path: Path, data: bytes, role: str) -> None:
     """PyTorch and d3rlpy checkpoints are pickles (zip archives holding data.pkl, or raw pickle streams): loading
     one would run code from the file, so orad never does."""
@@ -123,7 +146,13 @@ def _refuse_pickles(path: Path, data: bytes, role: str) -> None:
 
 
 def _refuse_unsupported_operators(path: Path, model, role: str) -> None:
-    from jaxonnxruntime import call_onnx
+    from jaxonnxruntime import call_onnx, config as jaxort_config
+
+    # Shape inputs computed inside the graph (Shape -> Concat -> Reshape, as jax2onnx and torch's dynamic-batch
+    # exports write them) are accepted: every call below traces the model on one row of fixed shape (1, d), so
+    # the shapes the graph computes are the same on every call.
+    jaxort_config.update("jaxort_only_allow_initializers_as_static_args", False)
+    _repair_clip()
 
     handlers = call_onnx._get_all_handlers(model.opset_import)  # noqa: SLF001 (pinned version; no public list)
     for node in model.graph.node:

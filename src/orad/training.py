@@ -31,6 +31,7 @@ from orad.envs import get_env
 from orad.errors import ConfigError, OradError
 from orad.options import option
 from orad.rundir import RunDir
+from orad.tracking import TrackingConfig, open_trackers
 
 
 @dataclass(frozen=True)
@@ -167,15 +168,22 @@ def _progress_bar(total: int, initial: int, enabled: bool):
                 smoothing=0.1, desc="train")
 
 
-def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print) -> TrainResult:
-    """Train (or resume, or just report a finished run) into directory `out`. See the module docstring."""
+def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print,
+          tracking: TrackingConfig | None = None, config_format: str = "toml") -> TrainResult:
+    """Train (or resume, or just report a finished run) into directory `out`. See the module docstring.
+    `tracking` also sends the metrics to TensorBoard, W&B or CSV files (orad.tracking); the run's resolved
+    config is written as RUN/config.toml (or .yaml: `config_format`), what `orad train --config` reads."""
     algo, algo_config = validate(config)
+    if tracking is not None:
+        tracking.validate()  # a missing package is an error now, not after the dataset is built
     jaxsetup.configure()
     dataset, env_spec = load_dataset(config.dataset, config.env or None, log=log)
     algo_config = algo.resolved(algo_config, dataset, config.steps)
     run = RunDir.at(out)
     defense_config = config.resolved_defense
-    resuming = run.claim(_identity(config, algo_config, env_spec, dataset), upgrade=_upgrade_identity)
+    identity = _identity(config, algo_config, env_spec, dataset)
+    resuming = run.claim(identity, upgrade=_upgrade_identity)
+    _write_config(run, config, algo_config, tracking, config_format)
     if run.finished:
         result = run.read_json(run.result_file)
         log(f"{run.path}: already finished ({result['steps']} steps); nothing to do")
@@ -184,8 +192,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     state = init_state(algo, algo_config, config.seeds, dataset.obs_dim, dataset.act_dim)
     started = (f"training {algo.name} on {dataset.source} ({env_spec.gym_id}, {dataset.size} transitions), "
                f"seeds {list(config.seeds)}, {config.steps} steps -> {run.path}")
+    trackers = (lambda step: open_trackers(tracking, run.path, config.seeds, step, identity)) if tracking else None
     fit = _fit(run, resuming, state, config, config.seeds, algo, algo_config, defense_config, None, env_spec, dataset,
-               progress, log, started)
+               progress, log, started, trackers)
     save_policy(run, algo, algo_config, fit.state, config.seeds, env_spec, dataset, defense_config)
     result = _write_result(run, fit.step, config.seeds, fit.elapsed, fit.last_metrics)
     log(f"finished: {fit.step} steps x {len(config.seeds)} seed(s) in {fit.elapsed:.1f} s "
@@ -194,7 +203,7 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
 
 
 def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root: str | Path,
-                  progress: bool = False, log=print) -> list[TrainResult]:
+                  progress: bool = False, log=print, tracking: TrackingConfig | None = None) -> list[TrainResult]:
     """Runs that differ only in their seed and defense weight, trained as ONE vmapped program: the GPU path,
     where a grid's seeds x lambdas fill the device as a few wide programs instead of many narrow ones.
 
@@ -207,6 +216,8 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
     if not configs or len(configs) != len(outs):
         raise ConfigError("train_vmapped needs one output directory per config, and at least one config")
     checked = [validate(c) for c in configs]
+    if tracking is not None:
+        tracking.validate()
     algo, algo_config = checked[0]
     shared = {_without_member(c, a) for c, (_, a) in zip(configs, checked)}
     if len(shared) > 1 or any(len(c.seeds) != 1 for c in configs):
@@ -217,8 +228,9 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
     algo_config = algo.resolved(algo_config, dataset, base.steps)
     runs = [RunDir.at(o) for o in outs]
     identities = [_identity(c, algo_config, env_spec, dataset) for c in configs]
-    for run, identity in zip(runs, identities):
+    for run, identity, config in zip(runs, identities, configs):
         run.claim(identity, upgrade=_upgrade_identity)
+        _write_config(run, config, algo_config, tracking, "toml")
     todo = [i for i, run in enumerate(runs) if not run.finished]
     if todo:
         digest = hashlib.sha256(json.dumps([identities[i] for i in todo], sort_keys=True).encode()).hexdigest()
@@ -229,8 +241,12 @@ def train_vmapped(configs: list[TrainConfig], outs: list[str | Path], group_root
         state = init_state(algo, algo_config, seeds, dataset.obs_dim, dataset.act_dim)
         started = (f"training {len(todo)} {algo.name} runs on {dataset.source} as one vmapped program "
                    f"(seeds {list(seeds)}, lambdas {[float(x) for x in lams]}), {base.steps} steps -> {group.path}")
+        def trackers(step):  # each member's records go to its own run directory's trackers
+            return _MemberTrackers([open_trackers(tracking, runs[i].path, configs[i].seeds, step, identities[i])
+                                    for i in todo])
+
         fit = _fit(group, resuming, state, base, seeds, algo, algo_config, base.resolved_defense, lams, env_spec,
-                   dataset, progress, log, started)
+                   dataset, progress, log, started, trackers if tracking else None)
         rows = group.read_metrics()
         for member, i in enumerate(todo):  # result.json last: a member is finished only when all its files are
             run, config = runs[i], configs[i]
@@ -258,10 +274,12 @@ class _Fit:
 
 
 def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: Algorithm, algo_config,
-         defense_config: DefenseConfig, lams, env_spec, dataset: Dataset, progress: bool, log, started: str) -> _Fit:
+         defense_config: DefenseConfig, lams, env_spec, dataset: Dataset, progress: bool, log, started: str,
+         open_tracking=None) -> _Fit:
     """The host loop shared by `train` and `train_vmapped`: compiled chunks of updates, one metrics line per
     member and chunk, divergence checks, learning-curve points and checkpoints in `run`. `lams` (one defense
-    weight per member) is None when every member uses `defense_config.lam`."""
+    weight per member) is None when every member uses `defense_config.lam`. `open_tracking(start_step)` opens
+    the trackers every metrics line also goes to (None: none)."""
     step, elapsed, resumed_from = 0, 0.0, None
     if resuming and run.checkpoint_file.is_file():
         state, meta = checkpoint.load(run.checkpoint_file, state)
@@ -297,6 +315,7 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
         checkpoint.save(run.checkpoint_file, state_at_step, {"step": at_step, "elapsed_s": elapsed})
         checkpoint_step = at_step
 
+    trackers = open_tracking(step) if open_tracking is not None else None
     bar = _progress_bar(config.steps, step, progress)
     try:
         while step < config.steps:
@@ -319,6 +338,8 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
                 for row, (ret, score) in zip(last_metrics, curve):
                     row.update(eval_return=ret, eval_normalized=score)
             run.append_metrics(last_metrics)
+            if trackers is not None:
+                trackers.log_rows(last_metrics)
             if step % config.checkpoint_every == 0 or step == config.steps:
                 save_checkpoint(step, state)
             bar.update(n)
@@ -326,10 +347,39 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
                             upd_s=f"{n * len(member_seeds) / seconds:.0f}")
     except KeyboardInterrupt:
         save_checkpoint(step, state)  # the last completed chunk: a Ctrl-C loses nothing
-        bar.close()
         raise
-    bar.close()
+    finally:
+        bar.close()
+        if trackers is not None:
+            trackers.close()
     return _Fit(state, step, elapsed, last_metrics, resumed_from)
+
+
+class _MemberTrackers:
+    """The trackers of a vmapped group's members: a metrics line goes to its member's run directory."""
+
+    def __init__(self, members: list):
+        self.members = members
+
+    def log_rows(self, rows: list[dict]) -> None:
+        for row in rows:
+            member = self.members[row["member"]]
+            if member is not None:
+                member.log_rows([_without(row, "member", "lam")])
+
+    def close(self) -> None:
+        for member in self.members:
+            if member is not None:
+                member.close()
+
+
+def _write_config(run: RunDir, config: TrainConfig, algo_config, tracking, fmt: str) -> None:
+    """RUN/config.<fmt>: every setting of the run, resolved; the other format's file, if any, is removed."""
+    from orad import config_file
+
+    config_file.write(run.path / f"config.{fmt}", config_file.resolved(config, algo_config, tracking), fmt)
+    for other in {"toml", "yaml"} - {fmt}:
+        (run.path / f"config.{other}").unlink(missing_ok=True)
 
 
 def _write_result(run: RunDir, step: int, seeds, elapsed: float, last_metrics: list[dict]) -> dict:

@@ -156,15 +156,37 @@ def deterministic_action(config: BCQConfig, actor_params: Any, obs: jnp.ndarray)
     return _perturb(config, actor_params["actor"], obs, a0)
 
 
+def _best_candidate(config: BCQConfig, actor_params: Any, obs: jnp.ndarray, latents: jnp.ndarray) -> jnp.ndarray:
+    """Of `n_action_samples` perturbed VAE candidates per state (obs (..., o); latents (..., n, 2a), or (n, 2a)
+    shared by every state), the one with the highest Q1. Written with broadcasts and a one-hot sum rather than
+    repeat/reshape/gather, so an exporter's graph of it has no data-dependent shapes."""
+    n = config.n_action_samples
+    obs_n = obs[..., None, :] + jnp.zeros((n, 1), obs.dtype)  # (..., n, o)
+    latents = latents + jnp.zeros_like(obs_n[..., :1])  # (..., n, 2a)
+    decoded = _vae(config, _act_dim(actor_params["vae"])).apply({"params": actor_params["vae"]}, obs_n, latents,
+                                                                method=VAE.decode)
+    candidates = _perturb(config, actor_params["actor"], obs_n, decoded)
+    q = q_value(config, actor_params["critic"], obs_n, candidates)  # (..., n)
+    best = jax.nn.one_hot(jnp.argmax(q, axis=-1), n, dtype=candidates.dtype)
+    return (candidates * best[..., None]).sum(axis=-2)
+
+
+def _latents(key: jax.Array, shape: tuple[int, ...], act_dim: int) -> jnp.ndarray:
+    return jnp.clip(jax.random.normal(key, (*shape, 2 * act_dim)), -0.5, 0.5)
+
+
 def act(config: BCQConfig, actor_params: Any, obs: jnp.ndarray, key: jax.Array) -> jnp.ndarray:
-    """BCQ's action: of `n_action_samples` perturbed VAE candidates per state, the one with the highest Q1."""
-    n, lead = config.n_action_samples, obs.shape[:-1]
-    flat = obs.reshape(-1, obs.shape[-1])
-    repeated = jnp.repeat(flat, n, axis=0)  # (B * n, o): candidates of a state are adjacent
-    candidates = _perturb(config, actor_params["actor"], repeated, _decode(config, actor_params["vae"], repeated, key))
-    q = q_value(config, actor_params["critic"], repeated, candidates).reshape(-1, n)
-    best = candidates.reshape(flat.shape[0], n, -1)[jnp.arange(flat.shape[0]), jnp.argmax(q, axis=1)]
-    return best.reshape(*lead, -1)
+    """BCQ's action: the best of `n_action_samples` candidates, from latents z ~ N(0, 1) clipped to
+    [-0.5, 0.5], drawn afresh for every state."""
+    latents = _latents(key, (*obs.shape[:-1], config.n_action_samples), _act_dim(actor_params["vae"]))
+    return _best_candidate(config, actor_params, obs, latents)
+
+
+def frozen_act(config: BCQConfig, key: jax.Array, act_dim: int):
+    """BCQ's action with its n latents drawn once from `key` and shared by every state: a deterministic
+    function of (actor_params, obs), which is what an exported file (ONNX holds no random numbers) can hold."""
+    latents = _latents(key, (config.n_action_samples,), act_dim)
+    return lambda actor_params, obs: _best_candidate(config, actor_params, obs, latents)
 
 
 def actor_params(state: BCQState) -> Any:
@@ -262,4 +284,5 @@ def steps_per_update(config: BCQConfig) -> int:
 ALGORITHM = Algorithm(
     name="bcq", title="BCQ", summary="Batch-Constrained deep Q-learning (Fujimoto, Meger & Precup, 2019)",
     config_cls=BCQConfig, init=init, update=update, act=act, deterministic_action=deterministic_action, actor_params=actor_params,
-    critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update, shown_metrics=("vae_loss",))
+    critic_params=critic_params, q_value=q_value, steps_per_update=steps_per_update, shown_metrics=("vae_loss",),
+    frozen_act=frozen_act)

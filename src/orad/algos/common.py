@@ -24,7 +24,7 @@ from flax import struct
 
 from orad import replay
 from orad.errors import ConfigError
-from orad.nets import CriticEnsemble
+from orad.nets import CriticEnsemble, ensemble_member
 
 CRITIC_STEP_METRICS = ("critic_loss", "q_mean", "critic_penalty")  # critic_loss: J(Q)'s own term, no penalty
 ACTOR_STEP_METRICS = ("actor_loss", "actor_penalty")  # actor_loss: J(pi) with the penalty, what is minimized
@@ -55,6 +55,9 @@ class Algorithm:
     # applied once when training starts (run.json records the result); None: the config is used as given
     resolve_config: Callable[..., Any] | None = None
     differentiable: bool = True  # False: its functions are host callbacks (an imported black-box policy)
+    # (config, key, act_dim) -> (actor_params, normalized_obs) -> action: `act` with its random draws made once
+    # from `key` (what an exported file holds); None: `act` draws nothing (it is `act(config, p, obs, None)`)
+    frozen_act: Callable[..., Any] | None = None
 
     def resolved(self, config, dataset, steps: int):
         return config if self.resolve_config is None else self.resolve_config(config, dataset, steps)
@@ -128,8 +131,7 @@ def twin_critics(hidden) -> CriticEnsemble:
 
 def first_critic(hidden, critic_params, obs: jnp.ndarray, action: jnp.ndarray) -> jnp.ndarray:
     """Q1(s, a) (B,) of a twin ensemble, without evaluating Q2: the critic attacks and actor losses use."""
-    q1_params = jax.tree.map(lambda p: p[:1], critic_params)
-    return CriticEnsemble(hidden, num=1).apply({"params": q1_params}, obs, action)[0]
+    return ensemble_member(hidden, critic_params, 0, obs, action)
 
 
 def twin_td_loss(q: jnp.ndarray, target: jnp.ndarray) -> jnp.ndarray:

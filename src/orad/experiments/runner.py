@@ -50,26 +50,28 @@ def train_config(job: TrainJob, spec: ExperimentSpec):
                                              **job.conventions))
 
 
-def train_group(jobs: list[TrainJob], spec: ExperimentSpec, store_path: Path) -> None:
+def train_group(jobs: list[TrainJob], spec: ExperimentSpec, store_path: Path, tracking=None) -> None:
     """Jobs that differ only in seed and lambda, trained as one vmapped program into their own run directories
     (`execute_job` then finds them trained and only evaluates them)."""
     from orad.training import train_vmapped
 
     runs = runs_dir(store_path)
     train_vmapped([train_config(j, spec) for j in jobs], [runs / j.key for j in jobs], runs / "vmapped",
-                  progress=False, log=lambda _: None)
+                  progress=False, log=lambda _: None, tracking=tracking)
 
 
-def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: Path) -> None:
-    """Train `job` (or resume it) and store each evaluation of the spec; raises on failure."""
+def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: Path, tracking=None) -> None:
+    """Train `job` (or resume it) and store each evaluation of the spec; raises on failure. `tracking`
+    (orad.tracking.TrackingConfig) also sends the run's metrics and each evaluation to its trackers."""
     from orad.attacks import AttackConfig, get_attack
     from orad.evaluation import evaluate
     from orad.policy import load_policy
+    from orad.tracking import log_evaluations
     from orad.training import train
 
     out = runs_dir(store_path) / job.key
     settings = spec.evaluation
-    result = train(train_config(job, spec), out, progress=False, log=lambda _: None)
+    result = train(train_config(job, spec), out, progress=False, log=lambda _: None, tracking=tracking)
     policy = load_policy(out)
     fitted: dict = {}  # auxiliary models (Q_R), fitted on first need and cached in the run directory
     for attack, eps in spec.evaluations:
@@ -87,6 +89,9 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
                                                          step_size=settings.step_size_at(eps)))
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
                           evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol)
+        if tracking is not None and tracking.active:
+            log_evaluations(tracking, out, [evaluation.summary()], result.steps,
+                            RunDir.at(out).read_json(RunDir.at(out).run_file)["identity"])
     run = RunDir.at(out)
     curve = [(row["step"], row["eval_return"], row["eval_normalized"]) for row in run.read_metrics()
              if "eval_normalized" in row]
@@ -134,7 +139,7 @@ def check_same_zoo(store: Store, datasets: set[str]) -> None:
                 "keep this one for its reports")
 
 
-def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1) -> None:
+def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1, tracking=None) -> None:
     """One worker process: pinned to `cpu`, single-threaded XLA, claims jobs until none is left."""
     _die_with_parent()
     if cpu is not None:
@@ -143,10 +148,10 @@ def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 
             os.sched_setaffinity(0, {cpu})
         except (AttributeError, OSError):
             pass  # not Linux, or the CPU is not ours: run unpinned
-    _worker_loop(spec, store_path, vmap)
+    _worker_loop(spec, store_path, vmap, tracking)
 
 
-def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1) -> None:
+def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1, tracking=None) -> None:
     """Claim jobs from the store and run them until none is left (the loop of every backend's workers). With
     `vmap` > 1 a worker claims up to that many jobs that differ only in seed and lambda, trains them as one
     vmapped program, then evaluates each."""
@@ -155,9 +160,9 @@ def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1) -> None:
         beating = [_heartbeat(store_path, job.key) for job in jobs]
         try:
             if len(jobs) > 1:
-                train_group(jobs, spec, Path(store_path))
+                train_group(jobs, spec, Path(store_path), tracking)
             for job in jobs:
-                _execute_recording_failure(job, spec, store, store_path)
+                _execute_recording_failure(job, spec, store, store_path, tracking)
         except Exception as err:  # the group's training failed: every member fails with its reason
             reason = str(err) if isinstance(err, OradError) else traceback.format_exc(limit=5)
             for job in jobs:
@@ -167,9 +172,10 @@ def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1) -> None:
                 stop.set()
 
 
-def _execute_recording_failure(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: str) -> None:
+def _execute_recording_failure(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: str,
+                               tracking=None) -> None:
     try:
-        execute_job(job, spec, store, Path(store_path))
+        execute_job(job, spec, store, Path(store_path), tracking)
     except OradError as err:
         store.fail(job.key, str(err))
     except Exception:  # a bug or a crash in one job must not stop the sweep; the store keeps the trace
@@ -212,7 +218,7 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
             f"{counts['pending']} pending, {(time.time() - started) / 60:.1f} min elapsed{eta}")
 
 
-def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1) -> None:
+def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1, tracking=None) -> None:
     """A Ray task: pinned like a local worker (to core `index` of its node), so that XLA partitions its work
     the same way and both backends compute the same numbers."""
     os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA
@@ -221,7 +227,7 @@ def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1
         os.sched_setaffinity(0, {cpus[index % len(cpus)]})
     except (AttributeError, OSError):
         pass
-    _worker_loop(spec, store_path, vmap)
+    _worker_loop(spec, store_path, vmap, tracking)
 
 
 def _start_ray(workers: int, address: str | None, log):
@@ -245,9 +251,10 @@ def _start_ray(workers: int, address: str | None, log):
 
 def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
               log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None,
-              vmap: int = 1) -> dict[str, int]:
+              vmap: int = 1, tracking=None) -> dict[str, int]:
     """Run (or resume) `spec` into the store at `store_path` with `workers` local processes or Ray tasks; with
-    `vmap` > 1 each worker trains up to that many runs that differ only in seed and lambda as one program."""
+    `vmap` > 1 each worker trains up to that many runs that differ only in seed and lambda as one program.
+    `tracking` (orad.tracking.TrackingConfig; its group is the spec's name) logs every run to its trackers."""
     from orad.errors import ConfigError
 
     if backend not in ("local", "ray"):
@@ -276,7 +283,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     if backend == "ray":
         ray, remote = _start_ray(workers, address, log)
         try:
-            pending = [remote.remote(spec, str(store_path), i, vmap) for i in range(workers)]
+            pending = [remote.remote(spec, str(store_path), i, vmap, tracking) for i in range(workers)]
 
             def running() -> bool:
                 nonlocal pending
@@ -287,8 +294,8 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         finally:
             ray.shutdown()
     context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
-    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)], vmap), daemon=True)
-                 for i in range(workers)]
+    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)], vmap, tracking),
+                                 daemon=True) for i in range(workers)]
     for process in processes:
         process.start()
     try:

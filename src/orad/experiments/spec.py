@@ -269,7 +269,7 @@ PRESETS = Path(__file__).resolve().parent / "presets"
 
 
 def load(path_or_preset: str) -> ExperimentSpec:
-    """A spec from a TOML file, or a preset by name (paper, quick, smoke)."""
+    """A spec from a TOML file, or a preset by name (paper, paper-cpu, quick, smoke)."""
     path = Path(path_or_preset)
     if not path.suffix and (PRESETS / f"{path_or_preset}.toml").is_file():
         path = PRESETS / f"{path_or_preset}.toml"
