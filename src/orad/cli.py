@@ -328,7 +328,8 @@ def _merge_config_file(args) -> str:
         if dest.startswith("algo."):
             owner, name = dest.split(".")[1:]
             if owner != algo:
-                raise ConfigError(f"--config {args.config}: [{owner}] holds {owner}'s hyperparameters, but --algo {algo}")
+                raise ConfigError(f"--config {args.config}: [{owner}] holds {owner}'s hyperparameters, "
+                                  f"but --algo {algo}")
             if getattr(args, "algo_" + name, None) is not None:  # the short flag given on the command line wins
                 continue
         if getattr(args, dest, None) is None:

@@ -128,7 +128,7 @@ def _section(value, cls: type, where: str, name: str, dest_prefix: str) -> dict[
 def _checked(value, kind, where: str, key: str):
     """`value` as the field type `kind` (int, float, str, or a tuple of ints), else a ConfigError."""
     if typing.get_origin(kind) is tuple:
-        if not isinstance(value, list) or not value or any(isinstance(v, bool) or not isinstance(v, int) for v in value):
+        if not isinstance(value, list) or not value or any(type(v) is not int for v in value):
             raise ConfigError(f"{where}: {key} must be a non-empty list of integers (got {value!r})")
         return tuple(value)
     if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
