@@ -61,11 +61,12 @@ def test_a_build_killed_before_its_rename_leaves_nothing_and_the_rerun_gives_the
 def test_training_killed_while_writing_a_checkpoint_resumes_to_the_uninterrupted_result(
         small_dataset_path, trained_run, tmp_path):
     """The run of the `trained_run` fixture, through the CLI, killed just before the rename of its second
-    checkpoint (run.json is the first atomic write): it resumes from the first and ends bit for bit equal."""
+    checkpoint (run.json and config.toml are the first two atomic writes): it resumes from the first and ends
+    bit for bit equal."""
     out = tmp_path / "killed"
     command = ("train", "--dataset", str(small_dataset_path), "--steps", "2000", "--seeds", "0,1", "--log-every",
                "500", "--checkpoint-every", "1000", "--eval-every", "1000", "--eval-episodes", "2", "--out", str(out))
-    _killed_at("fileio.before_rename:3", *command)
+    _killed_at("fileio.before_rename:4", *command)
     assert not (out / "policy.msgpack").exists()
     code, err = _main(command)
     assert code == 0 and "from step 1000/2000" in err, err
