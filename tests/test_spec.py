@@ -84,5 +84,5 @@ def test_malformed_specs_are_refused_naming_the_key(text, message):
 
 
 def test_unknown_file_names_the_presets(tmp_path):
-    with pytest.raises(ConfigError, match="presets: paper, quick, smoke"):
+    with pytest.raises(ConfigError, match="presets: paper, paper-cpu, quick, smoke"):
         spec.load(str(tmp_path / "missing.toml"))

@@ -387,6 +387,12 @@ def cmd_sweep(args) -> int:
     from orad.experiments import spec as spec_module
     from orad.experiments.runner import run_sweep
 
+    if args.status:
+        return _sweep_status(args)
+    if args.spec is None:
+        from orad.errors import ConfigError
+
+        raise ConfigError("give a spec file or preset name (or --status --store FILE to see a store's progress)")
     spec = spec_module.load(args.spec)
     if args.workers is not None and args.workers <= 0:
         from orad.errors import ConfigError
@@ -402,6 +408,37 @@ def cmd_sweep(args) -> int:
         print(f"sweep {spec.name}: {counts['done']} done, {counts['failed']} failed, {counts['pending']} pending; "
               f"store {store}")
     return 0 if counts["failed"] == 0 and counts["pending"] == 0 else 1
+
+
+def _sweep_status(args) -> int:
+    """`orad sweep --status`: a store's progress, read-only (safe beside the sweep that writes it)."""
+    from orad.errors import ConfigError
+    from orad.experiments import spec as spec_module
+    from orad.experiments.store import Store
+
+    if args.store is None and args.spec is None:
+        raise ConfigError("--status needs --store FILE (or the spec whose default store to read)")
+    store_path = Path(args.store) if args.store else (
+        Path("runs") / "sweeps" / spec_module.load(args.spec).name / "results.sqlite")
+    if not store_path.is_file():
+        raise ConfigError(f"{store_path}: no such results store")
+    store = Store(store_path, read_only=True)
+    try:
+        with store.snapshot():  # one read transaction: runs and evaluations of the same moment
+            counts, runs, evals = store.counts(), store.runs(), len(store.evals())
+    finally:
+        store.close()
+    failed = [r for r in runs if r["status"] == "failed"]
+    summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals,
+               "failed_runs": [{"label": r["label"], "error": (r["error"] or "").splitlines()[-1:]} for r in failed]}
+    if args.json:
+        _print_json(summary)
+    else:
+        print(f"{store_path}: {counts['done']}/{len(runs)} runs done, {counts['running']} running, "
+              f"{counts['pending']} pending, {counts['failed']} failed; {evals} evaluations stored")
+        for r in failed:
+            print(f"  failed: {r['label']}: {(r['error'] or '').strip().splitlines()[-1:] or ''}")
+    return 0
 
 
 def cmd_report(args) -> int:
@@ -725,7 +762,11 @@ def _add_sweep_command(commands) -> None:
         "  orad sweep paper --workers 1 --vmap 25      # on one GPU: seeds x lambdas as 25-wide programs",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    sweep.add_argument("spec", help="a spec file (.toml) or a preset name (paper, paper-cpu, quick, smoke)")
+    sweep.add_argument("spec", nargs="?", default=None,
+                       help="a spec file (.toml) or a preset name (paper, paper-cpu, quick, smoke)")
+    sweep.add_argument("--status", action="store_true",
+                       help="only print the store's progress (runs done / running / pending / failed, evaluations), "
+                       "read-only: safe while a sweep writes it")
     sweep.add_argument("--store", default=None, help="results store (default: runs/sweeps/NAME/results.sqlite); "
                        "run directories go into runs/ beside it")
     sweep.add_argument("--workers", type=int, default=None, help="worker processes, one per core (default: all cores)")

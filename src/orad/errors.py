@@ -23,3 +23,7 @@ class PolicyError(OradError):
 
 class RunDirError(OradError):
     """A run directory that is missing, incomplete, or holds a different run."""
+
+
+class DiskFullError(OradError):
+    """A write that ran out of space (a full disk, a quota, a file-size limit); what was there before is intact."""

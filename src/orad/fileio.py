@@ -1,18 +1,49 @@
 """Crash-safe file writes: write to a temporary name in the same folder, fsync, then rename.
 
 A reader therefore sees either the old complete file or the new complete file, never a partial one, even if
-the process is killed with SIGKILL mid-write (rename is atomic on POSIX file systems).
+the process is killed with SIGKILL mid-write (rename is atomic on POSIX file systems). A write that runs out of
+space (ENOSPC, a quota, a file-size limit) leaves the old file as it was and raises `DiskFullError` naming the
+path, so the command stops with one clear line and can be run again once there is room.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
 
+from orad.errors import DiskFullError
 from orad.faults import kill_point
+
+_NO_SPACE = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+_NO_SPACE_TEXT = ("no space left on device", "disk quota exceeded", "file too large", "database or disk is full")
+
+
+def is_out_of_space(err: BaseException) -> bool:
+    """Whether an error is a write that ran out of room (h5py and SQLite report it only in their message)."""
+    return getattr(err, "errno", None) in _NO_SPACE or any(t in str(err).lower() for t in _NO_SPACE_TEXT)
+
+
+def free_bytes(folder: str | os.PathLike) -> int:
+    """Room left for this user on the file system holding `folder`."""
+    try:
+        stats = os.statvfs(folder)
+    except OSError:
+        return -1
+    return stats.f_bavail * stats.f_frsize
+
+
+def out_of_space(path: str | os.PathLike, err: BaseException, kept: str = "") -> DiskFullError:
+    """The DiskFullError of a failed write to `path` (`kept`: what is intact, said to the user)."""
+    code = getattr(err, "errno", None)
+    text = str(err).lower()
+    reason = os.strerror(code) if code in _NO_SPACE else next((t for t in _NO_SPACE_TEXT if t in text), "no space")
+    return DiskFullError(f"{path}: no space left to write it ({reason}); "
+                         f"{kept or 'no partial file is left, and the one there before (if any) is intact'}; "
+                         "free some space and run the same command again")
 
 
 @contextlib.contextmanager
@@ -29,6 +60,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         kill_point("fileio.before_rename")
         os.replace(tmp, path)
         _fsync_dir(path.parent)
+    except (OSError, RuntimeError) as err:  # h5py raises RuntimeError for some failed writes
+        if is_out_of_space(err):
+            raise out_of_space(path, err) from None
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -55,6 +90,18 @@ def _fsync_dir(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def append_text(path: str | os.PathLike, text: str) -> None:
+    """Append to a log (metrics.jsonl, a CSV): a line cut short by a full disk is skipped by its readers."""
+    try:
+        with open(path, "a") as f:
+            f.write(text)
+            f.flush()
+    except OSError as err:
+        if is_out_of_space(err):
+            raise out_of_space(path, err, "its complete lines are intact") from None
+        raise
 
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> None:

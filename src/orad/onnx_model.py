@@ -36,7 +36,7 @@ _PICKLE_SUFFIXES = (".pt", ".pth", ".d3", ".pkl", ".pickle", ".ckpt", ".bin")
 
 # ONNX writes shapes and indices as int64; JAX (x64 off, as orad runs it) holds them as int32, which is exact
 # for any shape an MLP has. The warning JAX prints for each such cast says nothing a user can act on.
-warnings.filterwarnings("ignore", message="Explicitly requested dtype int64", category=UserWarning)
+warnings.filterwarnings("ignore", message="Explicitly requested dtype int64 requested", category=UserWarning)
 
 
 class ModelFileError(OradError):

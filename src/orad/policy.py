@@ -107,9 +107,7 @@ def load_policy(run_dir: str | os.PathLike) -> Policy:
         raise RunDirError(f"{run.path}: no such run directory")
     if not run.policy_file.is_file():
         raise RunDirError(f"{run.path}: no trained policy (policy.msgpack missing; has the run finished?)")
-    from flax import serialization
-
-    meta = serialization.msgpack_restore(run.policy_file.read_bytes()).get("meta", {})
+    meta = checkpoint.read_meta(run.policy_file)  # its checksum verified: a damaged file is refused here
     try:
         algo = get_algorithm(meta["algo"])
         env = get_env(meta["env"])

@@ -122,9 +122,12 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     if not Path(store_path).is_file():
         raise ConfigError(f"{store_path}: no such results store")
     store = Store(store_path, read_only=True)  # a report never changes the store it reads
-    runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
-    evals = store.evals()
-    store.close()
+    try:
+        with store.snapshot():  # one moment of a store a sweep may be writing: runs and evaluations agree
+            runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
+            evals = store.evals()
+    finally:
+        store.close()
     # by_lam[method][dataset][lam] = Cell for that lambda
     by_lam: dict = defaultdict(lambda: defaultdict(dict))
     evaluations: dict = {}

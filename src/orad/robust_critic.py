@@ -33,7 +33,7 @@ from flax import struct
 
 from orad import checkpoint, replay
 from orad.envs import make_env
-from orad.errors import ConfigError
+from orad.errors import ConfigError, RunDirError
 from orad.nets import CriticEnsemble
 from orad.options import option
 from orad.policy import Policy
@@ -276,7 +276,10 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     template = jax.vmap(lambda k: _q_net(config).init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"])(
         jax.random.split(jax.random.key(0), len(policy.seeds)))
     if path.is_file() and path.with_suffix(".json").is_file():  # the parameters are written last
-        return checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
+        try:
+            return checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
+        except (RunDirError, ValueError) as err:  # a damaged cache: fitted again (deterministic), never used
+            log(f"warning: {err}; fitting Q_R again")
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
         f"{config.fit_steps} TD steps (cached in {path.parent})")
     buffers = collect(policy, config, seed)

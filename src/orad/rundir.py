@@ -1,7 +1,8 @@
 """The layout of a run directory, and what makes re-running a command resume instead of start over.
 
     RUN_DIR/run.json          what the run is: configs, task, dataset fingerprint, normalization (written first)
-    RUN_DIR/checkpoint.msgpack  full training state of all seeds, with its step (atomic, every N steps)
+    RUN_DIR/checkpoint.msgpack  full training state of all seeds, with its step (atomic, checksummed, every N steps)
+    RUN_DIR/checkpoint.prev.msgpack  the one before it (a damaged last checkpoint falls back to it)
     RUN_DIR/metrics.jsonl     one line per seed and logging interval
     RUN_DIR/policy.msgpack    the trained actors and normalization: what `load_policy` reads
     RUN_DIR/result.json       written last; its presence means the run finished
@@ -33,6 +34,11 @@ class RunDir:
     @property
     def checkpoint_file(self) -> Path:
         return self.path / "checkpoint.msgpack"
+
+    @property
+    def previous_checkpoint_file(self) -> Path:
+        """The checkpoint before the last one: kept so a damaged last checkpoint costs one interval, not the run."""
+        return self.path / "checkpoint.prev.msgpack"
 
     @property
     def metrics_file(self) -> Path:
@@ -88,10 +94,7 @@ class RunDir:
         return False
 
     def append_metrics(self, rows: list[dict]) -> None:
-        with open(self.metrics_file, "a") as f:
-            for row in rows:
-                f.write(json.dumps(row) + "\n")
-            f.flush()
+        fileio.append_text(self.metrics_file, "".join(json.dumps(row) + "\n" for row in rows))
 
     def read_metrics(self) -> list[dict]:
         """Every complete metrics line (a line cut short by a kill is skipped)."""

@@ -24,12 +24,14 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib
 import json
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
+from orad import fileio
 from orad.errors import ConfigError
 from orad.options import option
 
@@ -56,7 +58,7 @@ class TrackingConfig:
             module, extra = EXTRAS.get(kind, (None, None))
             if module is not None:
                 try:
-                    __import__(module)
+                    importlib.import_module(module)
                 except ImportError:
                     raise ConfigError(f"--log {kind} needs the {module} package: pip install 'orad[{extra}]'") from None
         return self
@@ -185,9 +187,8 @@ class _Csv:
 
     @staticmethod
     def _keep_until(path: Path, step: int) -> None:
-        rows = [r for r in csv.reader(path.read_text().splitlines()) if len(r) == 3 and int(r[1]) <= step]
-        from orad import fileio
-
+        rows = [r for r in csv.reader(path.read_text().splitlines())
+                if len(r) == 3 and r[1].isdigit() and int(r[1]) <= step]  # (a line cut short is dropped)
         fileio.write_bytes(path, "".join(f"{i + 1},{r[1]},{r[2]}\n" for i, r in enumerate(rows)).encode())
 
     def log(self, seed, step, scalars):
@@ -197,8 +198,7 @@ class _Csv:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 self.lines[path] = len(path.read_text().splitlines()) if path.exists() else 0
             self.lines[path] += 1
-            with open(path, "a") as f:
-                f.write(f"{self.lines[path]},{step},{value!r}\n")
+            fileio.append_text(path, f"{self.lines[path]},{step},{value!r}\n")
 
     def flush(self):
         pass  # each line is written and closed as it is logged

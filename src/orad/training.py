@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -28,7 +29,7 @@ from orad.data.dataset import Dataset
 from orad.defenses import CONVENTIONS, NO_DEFENSE, Defense, DefenseConfig, make_defense, upgrade_legacy
 from orad.data.registry import load_dataset
 from orad.envs import get_env
-from orad.errors import ConfigError, OradError
+from orad.errors import ConfigError, OradError, RunDirError
 from orad.options import option
 from orad.rundir import RunDir
 from orad.tracking import TrackingConfig, open_trackers
@@ -281,11 +282,12 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
     weight per member) is None when every member uses `defense_config.lam`. `open_tracking(start_step)` opens
     the trackers every metrics line also goes to (None: none)."""
     step, elapsed, resumed_from = 0, 0.0, None
-    if resuming and run.checkpoint_file.is_file():
-        state, meta = checkpoint.load(run.checkpoint_file, state)
+    restored = _restore_checkpoint(run, state, log) if resuming else None
+    if restored is not None:
+        state, meta, source = restored
         step, elapsed, resumed_from = int(meta["step"]), float(meta["elapsed_s"]), int(meta["step"])
         run.truncate_metrics(step)
-        log(f"resuming {run.path} from step {step}/{config.steps} (checkpoint)")
+        log(f"resuming {run.path} from step {step}/{config.steps} ({source})")
     else:
         run.truncate_metrics(0)
         log(started)
@@ -308,10 +310,12 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
                     for i, seed in enumerate(member_seeds)]
 
     last_metrics: list[dict] = []
-    checkpoint_step = step if resuming and run.checkpoint_file.is_file() else None
+    checkpoint_step = step if restored is not None else None
 
     def save_checkpoint(at_step: int, state_at_step) -> None:
         nonlocal checkpoint_step
+        if run.checkpoint_file.is_file():  # the last one becomes the previous one (a rename: atomic)
+            os.replace(run.checkpoint_file, run.previous_checkpoint_file)
         checkpoint.save(run.checkpoint_file, state_at_step, {"step": at_step, "elapsed_s": elapsed})
         checkpoint_step = at_step
 
@@ -353,6 +357,29 @@ def _fit(run: RunDir, resuming: bool, state, config: TrainConfig, seeds, algo: A
         if trackers is not None:
             trackers.close()
     return _Fit(state, step, elapsed, last_metrics, resumed_from)
+
+
+def _restore_checkpoint(run: RunDir, template, log):
+    """(state, meta, which file) from the run's last checkpoint, or from the one before it when the last is
+    damaged or missing (a kill between the two renames); None when the run has none yet."""
+    candidates = [f for f in (run.checkpoint_file, run.previous_checkpoint_file) if f.is_file()]
+    problems = []
+    for path in candidates:
+        try:
+            state, meta = checkpoint.load(path, template)
+        except RunDirError as err:  # a checksum that does not match, a file cut short, one of another run
+            problems.append(str(err))
+            log(f"warning: {err}")
+            continue
+        if path == run.checkpoint_file:
+            return state, meta, "checkpoint"
+        if run.checkpoint_file.is_file():  # kept aside, so the next save cannot make it the previous one
+            os.replace(run.checkpoint_file, run.path / "checkpoint.damaged.msgpack")
+        return state, meta, f"{path.name}: the last checkpoint was damaged or missing"
+    if problems:
+        raise RunDirError(f"{run.path}: no usable checkpoint to resume from: {'; '.join(problems)}; delete the "
+                          "directory to train the run again from the start")
+    return None
 
 
 class _MemberTrackers:

@@ -95,6 +95,7 @@ class Store:
                 if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
                     self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
         except (sqlite3.DatabaseError, OSError) as err:
+            self._raise_if_full(err, "the store's committed rows are intact")
             raise ConfigError(f"{self.path}: not a usable results store ({err})") from None
         self._db.row_factory = sqlite3.Row
 
@@ -106,15 +107,41 @@ class Store:
 
         class _Tx:
             def __enter__(self):
-                store._db.execute("BEGIN IMMEDIATE")
+                try:
+                    store._db.execute("BEGIN IMMEDIATE")
+                except sqlite3.OperationalError as err:
+                    store._raise_if_full(err)
+                    raise
                 return store._db
 
             def __exit__(self, kind, value, tb):
                 kill_point("store.before_commit")
-                store._db.execute("COMMIT" if kind is None else "ROLLBACK")
+                try:
+                    if kind is not None:
+                        store._db.execute("ROLLBACK")
+                        if isinstance(value, sqlite3.OperationalError):
+                            store._raise_if_full(value)
+                        return False
+                    store._db.execute("COMMIT")
+                except sqlite3.OperationalError as err:  # COMMIT itself can run out of room (the WAL grows)
+                    if store._db.in_transaction:
+                        store._db.execute("ROLLBACK")
+                    store._raise_if_full(err)
+                    raise
                 return False
 
         return _Tx()
+
+    def _raise_if_full(self, err: BaseException, kept: str = "every committed row is intact (this transaction "
+                       "was rolled back)") -> None:
+        from orad import fileio
+
+        # SQLite reports a full disk as SQLITE_FULL, except where it fails to create or grow its -wal/-shm files
+        # (a plain "disk I/O error"): then the folder's free space tells.
+        full = fileio.is_out_of_space(err) or ("disk i/o error" in str(err).lower()
+                                               and 0 <= fileio.free_bytes(self.path.parent) < 1 << 20)
+        if full:
+            raise fileio.out_of_space(self.path, err, kept) from None
 
     def add_jobs(self, spec_name: str, jobs: list[TrainJob]) -> int:
         """Insert jobs not yet in the store (as pending); returns how many were new."""
@@ -204,6 +231,21 @@ class Store:
                                 (key, attack, eps)).fetchall()
         wanted = canonical_protocol(attack, protocol)
         return any(canonical_protocol(attack, row[0]) == wanted for row in rows)
+
+    def snapshot(self):
+        """A read transaction: every query inside sees the store as of one moment (WAL readers never block
+        the writer, nor it them)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def reading():
+            self._db.execute("BEGIN")
+            try:
+                yield self
+            finally:
+                self._db.execute("COMMIT")
+
+        return reading()
 
     def counts(self) -> dict[str, int]:
         rows = self._db.execute("SELECT status, COUNT(*) FROM runs GROUP BY status").fetchall()
