@@ -47,11 +47,15 @@ def _raylets() -> dict[int, psutil.Process]:
 def cluster(tmp_path):
     """A head (GCS on a free loopback port) and a second node joined with `ray start --address`, stopped and
     cleaned up afterwards. Yields (address, the second node's raylet process)."""
+    import shutil
+    import tempfile
+
+    temp = tempfile.mkdtemp(prefix="oradray", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
     port, second_manager = _free_port(), _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
     common = ["--num-cpus", "1", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
     head = subprocess.run([RAY, "start", "--head", "--port", str(port), "--include-dashboard", "false",
-                           "--temp-dir", str(tmp_path / "ray"), "--resources", '{"head_node": 1}', *common],
+                           "--temp-dir", temp, "--resources", '{"head_node": 1}', *common],
                           capture_output=True, text=True, env=env, timeout=180)
     assert head.returncode == 0, head.stderr
     try:
@@ -63,8 +67,12 @@ def cluster(tmp_path):
         raylet = _raylets()[second_manager]
         assert second_manager not in before
         yield f"127.0.0.1:{port}", raylet
-    finally:
-        subprocess.run([RAY, "stop", "--force"], capture_output=True, env=env, timeout=120)
+    finally:  # this cluster's processes only (`ray stop` would also stop a user's own cluster on this machine)
+        ours = [p for p in psutil.process_iter(["cmdline"]) if temp in " ".join(p.info["cmdline"] or [])]
+        for proc in ours:
+            _kill_tree(proc)
+        psutil.wait_procs(ours, timeout=30)
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def _running(store) -> list[str]:
