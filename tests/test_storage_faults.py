@@ -190,6 +190,11 @@ def test_a_full_disk_stops_a_store_transaction_with_every_committed_row_intact(d
         full = subprocess.run([*writer, "20", "100000"], capture_output=True, text=True, preexec_fn=lambda: (
             signal.signal(signal.SIGXFSZ, signal.SIG_IGN), resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))))
     assert full.returncode == 1 and f"DiskFullError: {store}: no space left to write it" in full.stderr, full.stderr
+    spec = disk.root.parent / "tiny.toml"  # the command line on the same full disk: adding a sweep's jobs
+    from test_sweep import SPEC
+
+    spec.write_text(SPEC.format(dataset="hopper-medium"))
+    _no_space(disk.run("sweep", str(spec), "--store", str(store)), store)
     disk.free()  # (SQLite needs room for its -shm file even to read)
     with sqlite3.connect(store) as db:
         assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
