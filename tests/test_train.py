@@ -27,9 +27,10 @@ def test_run_directory_holds_metrics_checkpoint_policy_and_result(trained_run):
             assert np.isfinite(row[key])
     result = json.loads(run.result_file.read_text())
     assert result["steps"] == 2000 and result["seeds"] == [0, 1] and result["updates_per_s"] > 0
-    from flax import serialization
+    from orad import checkpoint
 
-    assert serialization.msgpack_restore(run.checkpoint_file.read_bytes())["meta"]["step"] == 2000
+    assert checkpoint.read_meta(run.checkpoint_file)["step"] == 2000  # the last two checkpoints are kept
+    assert checkpoint.read_meta(run.previous_checkpoint_file)["step"] == 1000
 
 
 def test_policy_acts_on_raw_observations(trained_run, small_dataset_path):

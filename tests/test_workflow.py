@@ -113,9 +113,11 @@ def test_tensorboard_and_csv_show_the_metrics_and_scores_a_resumed_run_logs_each
     # trackers have seen steps 300 and 400, the run restarts from step 200.
     killed = run_cli(*args, env={"ORAD_KILL_AT": "fileio.before_rename:4"})
     assert killed.returncode == -9, killed.stderr
-    from flax import serialization
+    from orad import checkpoint
 
-    assert serialization.msgpack_restore((run / "checkpoint.msgpack").read_bytes())["meta"]["step"] == 200
+    # the step-200 checkpoint, moved aside as the previous one just before the killed write of the next
+    assert checkpoint.read_meta(run / "checkpoint.prev.msgpack")["step"] == 200
+    assert not (run / "checkpoint.msgpack").exists()
     assert max(int(r[1]) for r in csv.reader((run / "csv/seed_0/train/q_mean.csv").read_text().splitlines())) >= 300
     done = run_cli(*args)
     assert done.returncode == 0 and "resuming" in done.stderr, done.stderr
