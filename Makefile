@@ -26,10 +26,10 @@ demo: $(STAMP)
 	@echo; echo "report: $(DEMO)/report (tables *.md, *.tex; figures *.png; every number in summary.json)"
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 bench: $(STAMP) peer-venv
 	$(BIN)/python benchmarks/td3bc_speed.py
