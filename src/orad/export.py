@@ -111,9 +111,9 @@ def _export_onnx(policy: Policy, folder: Path, with_critic: bool, seed: int | No
 
     # Read back with orad's own ONNX loader (jaxonnxruntime): the file must act as orad does.
     loaded = onnx_model.load(written["policy"], (spec.obs_dim,), spec.act_dim, role="policy")
-    errors = {"policy": float(np.abs(np.asarray(loaded(probe)) - np.asarray(jax.jit(act)(probe))).max())}
+    actions = np.asarray(jax.jit(act)(probe))
+    errors = {"policy": float(np.abs(np.asarray(loaded(probe)) - actions).max())}
     if with_critic:
-        actions = np.asarray(jax.jit(act)(probe))
         loaded_q = onnx_model.load(written["critic"], (spec.obs_dim, spec.act_dim), 1, role="critic")
         reference = np.asarray(q1(probe, actions))
         # Q is in return units (hundreds): its error is relative to max(1, |Q|), the actions' absolute

@@ -72,6 +72,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     out = runs_dir(store_path) / job.key
     settings = spec.evaluation
     result = train(train_config(job, spec), out, progress=False, log=lambda _: None, tracking=tracking)
+    identity = RunDir.at(out).read_json(RunDir.at(out).run_file)["identity"] if tracking is not None else None
     policy = load_policy(out)
     fitted: dict = {}  # auxiliary models (Q_R), fitted on first need and cached in the run directory
     for attack, eps in spec.evaluations:
@@ -90,8 +91,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
                           evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol)
         if tracking is not None and tracking.active:
-            log_evaluations(tracking, out, [evaluation.summary()], result.steps,
-                            RunDir.at(out).read_json(RunDir.at(out).run_file)["identity"])
+            log_evaluations(tracking, out, [evaluation.summary()], result.steps, identity)
     run = RunDir.at(out)
     curve = [(row["step"], row["eval_return"], row["eval_normalized"]) for row in run.read_metrics()
              if "eval_normalized" in row]
