@@ -7,7 +7,9 @@ uses the same dataset (hopper-standin, obs 11 / act 3), batch 256 and 256-256 ac
 process with 2 threads, seed 0; defenses use the paper's training attack (PGD 5 steps of 0.01, eps 0.05; the
 critic defense's default attack is the critic attack, the actor defense's the actor attack). Compile time is
 excluded; each figure is the median of the repeats. d3rlpy runs in its own virtual environment
-(`make peer-venv`) with the settings listed in benchmarks/peer_d3rlpy.py.
+(`make peer-venv`) with the settings listed in benchmarks/peer_d3rlpy.py. Each row's fraction sets its rate x
+its FLOPs per critic step (as XLA counts them) against the one-process limit of benchmarks/machine_limit.py
+(the best float32 GEMM rate of XLA, numpy and PyTorch, probed before and after the rows, the higher used).
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cpu_name, flops_per_step, matmul_gflops, measure_d3rlpy, write_section  # noqa: E402
+import machine_limit  # noqa: E402
+from common import cpu_name, flops_per_step, measure_d3rlpy, write_section  # noqa: E402
 
 # Gradient steps per timed repeat: a few seconds each on this machine.
 STEPS = {"td3bc": 2000, "cql": 200, "bcq": 200, "iql": 1000}
@@ -77,6 +80,7 @@ def main() -> None:
 
     names = args.algos.split(",")
     rows = [row for row in ROWS if row[1] in names]
+    before = machine_limit.measure(1)
     results: list[dict] = []
     peers: dict[str, dict | None] = {}
     for label, name, overrides, compare in rows:
@@ -88,8 +92,8 @@ def main() -> None:
             peers[name] = measure_d3rlpy(name, max(100, steps // 2))
         results.append({"label": label, "algo": name, **rates, "d3rlpy": peers.get(name) if compare else None})
         print(json.dumps(results[-1]), flush=True)
-    gflops = matmul_gflops()
-    print(json.dumps({"matmul_gflops": gflops}))
+    limit = before.merged(machine_limit.measure(1))
+    print(json.dumps({"limit_gflops": limit.gflops, "readings": limit.readings}))
     if args.no_write:
         return
 
@@ -116,23 +120,24 @@ def main() -> None:
         )
     lines += [
         "",
-        f"Fraction of the arithmetic floor: the FLOPs of one critic step as XLA counts them on the compiled update "
-        f"(matmuls and element-wise work) at this machine's measured float32 matmul rate, {gflops:.0f} GFLOP/s "
-        "(a 256x256x256 product, best of 5). d3rlpy's row uses orad's FLOP count of the same method.",
+        f"Fraction of the limit: the FLOPs of one critic step as XLA counts them on the compiled update (matmuls "
+        f"and element-wise work) x the row's rate, over the machine's limit: {limit.describe()}. d3rlpy's row uses "
+        "orad's FLOP count of the same method.",
         "",
-        "| algorithm | GFLOP per step (none / critic / actor) | floor updates/s (none) | no defense | critic defense "
+        "| algorithm | GFLOP per step (none / critic / actor) | limit updates/s (none) | no defense | critic defense "
         "| actor defense | d3rlpy |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
+    kinds = ("none", "critic", "actor")
     for r in results:
-        floor = {d: gflops * 1e9 / r["flops"][d] for d in ("none", "critic", "actor")}
         peer = r["d3rlpy"]["updates_per_s"] if r["d3rlpy"] else None
-        peer_share = f"{100 * peer / floor['none']:.0f}%" if peer else "-"
-        kinds = ("none", "critic", "actor")
+        peer_share = limit.share(peer, r["flops"]["none"]) if peer else "-"
         lines.append(f"| {r['label']} | " + " / ".join(f"{r['flops'][d] / 1e9:.2f}" for d in kinds)
-                     + f" | {floor['none']:.0f} | " + " | ".join(f"{100 * r[d] / floor[d]:.0f}%" for d in kinds)
-                     + f" | {peer_share} |")
+                     + f" | {limit.updates_per_s(r['flops']['none']):.0f} | "
+                     + " | ".join(limit.share(r[d], r["flops"][d]) for d in kinds) + f" | {peer_share} |")
     lines += [
+        "",
+        machine_limit.NOTE,
         "",
         "Updates/s are critic gradient steps per second; cost = undefended rate / defended rate. d3rlpy updates "
         "its actor every step (orad every second step, as the paper does), a small share of CQL's and BCQ's work.",

@@ -1,5 +1,6 @@
-"""What every benchmark shares: the machine's name, the d3rlpy peer run, and rewriting one marked section of
-docs/BENCHMARKS.md (leaving the other benchmarks' sections as they are)."""
+"""What every benchmark shares: the machine's name, the d3rlpy peer run, XLA's FLOP count of an update, and
+rewriting one marked section of docs/BENCHMARKS.md (leaving the other benchmarks' sections as they are). The
+arithmetic limit the rows are set against is machine_limit.py."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ import json
 import platform
 import re
 import subprocess
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,25 +56,10 @@ def measure_d3rlpy(algo: str, steps: int, threads: int = 2) -> dict | None:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def matmul_gflops(n: int = 256, reps: int = 400) -> float:
-    """This machine's float32 matmul rate (GFLOP/s, best of 5) on n x n products: the arithmetic floor's rate."""
-    import jax
-    import jax.numpy as jnp
-
-    a, b = jnp.ones((n, n)) * 0.01, jnp.ones((n, n)) * 0.01
-    loop = jax.jit(lambda a, b: jax.lax.fori_loop(0, reps, lambda i, x: (x @ b) * 0.5, a))
-    loop(a, b).block_until_ready()
-    best = float("inf")
-    for _ in range(5):
-        started = time.perf_counter()
-        loop(a, b).block_until_ready()
-        best = min(best, time.perf_counter() - started)
-    return 2 * n**3 * reps / best / 1e9
-
-
-def flops_per_step(chunk, state, data, algo, algo_config) -> float:
+def flops_per_step(chunk, state, data, algo, algo_config, *extra) -> float:
     """FLOPs of one critic gradient step, counted by XLA on the compiled update (a scan body is counted once,
-    so a 1-update chunk gives one update's cost), divided by the critic steps an update performs."""
-    analysis = chunk.lower(state, data, 1).compile().cost_analysis()
+    so a 1-update chunk gives one update's cost), divided by the critic steps an update performs. For a
+    vmapped chunk this is the cost of all its members together; `extra` are the chunk's further arguments."""
+    analysis = chunk.lower(state, data, 1, *extra).compile().cost_analysis()
     analysis = analysis[0] if isinstance(analysis, list) else analysis
     return float(analysis["flops"]) / algo.steps_per_update(algo_config)

@@ -4,8 +4,9 @@
 
 An "update" is one gradient step of the critics (the unit runs are measured in: 500k in the paper); the actor
 and targets update every second one, as in TD3+BC. All rows use the same dataset (hopper-standin, 50k
-transitions, obs 11 / act 3) and batch 256, 256-256 networks. The arithmetic floor is the FLOPs of one
-update from the network shapes over this CPU's measured rate for a 256x256x256 float32 matmul.
+transitions, obs 11 / act 3) and batch 256, 256-256 networks. Each row's fraction sets its updates/s x the
+FLOPs of one update (as XLA counts them on the compiled program) against the machine's limit in that row's
+thread layout (benchmarks/machine_limit.py: the best float32 GEMM rate, probed before and after the rows).
 """
 
 from __future__ import annotations
@@ -21,11 +22,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import cpu_name, matmul_gflops, measure_d3rlpy, write_section  # noqa: E402
+import machine_limit  # noqa: E402
+from common import cpu_name, flops_per_step, measure_d3rlpy, write_section  # noqa: E402
 
 
-def measure_orad(seeds: int, steps: int, repeats: int) -> float:
-    """Steady-state gradient steps per second summed over `seeds` vmapped seeds (compile excluded)."""
+def measure_orad(seeds: int, steps: int, repeats: int) -> tuple[float, float]:
+    """(steady-state gradient steps per second summed over `seeds` vmapped seeds, compile excluded; XLA's FLOPs
+    of one seed's gradient step)."""
     import jax
 
     from orad.algos import get_algorithm
@@ -39,22 +42,14 @@ def measure_orad(seeds: int, steps: int, repeats: int) -> float:
     state = init_state(algo, config, tuple(range(seeds)), dataset.obs_dim, dataset.act_dim)
     chunk = make_train_chunk(algo, config)
     n_updates = steps // algo.steps_per_update(config)
+    flops = flops_per_step(chunk, state, data, algo, config) / seeds
     state, _ = jax.block_until_ready(chunk(state, data, n_updates))  # compile + warm-up
     rates = []
     for _ in range(repeats):
         started = time.perf_counter()
         state, _ = jax.block_until_ready(chunk(state, data, n_updates))
         rates.append(steps * seeds / (time.perf_counter() - started))
-    return sorted(rates)[len(rates) // 2]
-
-
-def td3bc_flops_per_update(obs: int, act: int, hidden: int = 256, batch: int = 256) -> float:
-    """Matmul FLOPs of one critic update plus half an actor update (backward = 2x forward for weights+inputs)."""
-    mlp = lambda i, o: i * hidden + hidden * hidden + hidden * o  # noqa: E731  multiply-adds per sample
-    q, pi = mlp(obs + act, 1), mlp(obs, act)
-    critic_step = pi + 2 * q + 2 * q * 3  # target actor + target twin forward; twin forward + backward
-    actor_step = pi * 3 + q * 3  # actor forward + backward; Q1 forward + backward to the action
-    return 2 * batch * (critic_step + actor_step / 2)
+    return sorted(rates)[len(rates) // 2], flops
 
 
 def two_pinned_processes(steps: int, repeats: int) -> float:
@@ -66,6 +61,11 @@ def two_pinned_processes(steps: int, repeats: int) -> float:
     return sum(json.loads(p.communicate()[0].strip().splitlines()[-1])["updates_per_s"] for p in procs)
 
 
+def limits() -> dict[int, "machine_limit.Limit"]:
+    """The machine's limit for both layouts the rows use: this process (2 threads) and 2 pinned processes."""
+    return {1: machine_limit.measure(1), 2: machine_limit.measure(2)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2000, help="gradient steps per timed repeat")
@@ -74,31 +74,33 @@ def main() -> None:
     parser.add_argument("--no-write", action="store_true", help="print only; do not touch docs/BENCHMARKS.md")
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps({"updates_per_s": measure_orad(1, args.steps, args.repeats)}))
+        print(json.dumps({"updates_per_s": measure_orad(1, args.steps, args.repeats)[0]}))
         return
 
     import jax
 
-    results = {
-        "orad_1_seed": measure_orad(1, args.steps, args.repeats),
-        "orad_5_seeds_vmapped": measure_orad(5, args.steps, args.repeats),
-        "orad_2_pinned_processes": two_pinned_processes(args.steps, args.repeats),
-    }
+    before = limits()
+    one, flops = measure_orad(1, args.steps, args.repeats)
+    vmapped, vmapped_flops = measure_orad(5, args.steps, args.repeats)
+    results = {"orad_1_seed": one, "orad_5_seeds_vmapped": vmapped,
+               "orad_2_pinned_processes": two_pinned_processes(args.steps, args.repeats)}
     peer = measure_d3rlpy("td3bc", args.steps)
-    gflops = matmul_gflops()
-    flops = td3bc_flops_per_update(11, 3)
-    floor = gflops * 1e9 / flops
-    print(json.dumps({**results, "d3rlpy": peer, "matmul_gflops": gflops, "floor": floor}, indent=2))
+    after = limits()
+    limit = {layout: before[layout].merged(after[layout]) for layout in before}
+    print(json.dumps({**results, "d3rlpy": peer, "flops_per_update": flops, "vmapped_flops_per_seed": vmapped_flops,
+                      "limit_gflops": {k: v.gflops for k, v in limit.items()}}, indent=2))
     if args.no_write:
         return
 
     peer_rate = peer["updates_per_s"] if peer else None
     ratio = lambda r: f"{r / peer_rate:.2f}x" if peer_rate else "n/a"  # noqa: E731
-    rows = [
-        ("orad TD3+BC, 1 seed, 1 process (2 threads)", results["orad_1_seed"]),
-        ("orad TD3+BC, 5 seeds vmapped, 1 process", results["orad_5_seeds_vmapped"]),
-        ("orad TD3+BC, 2 processes pinned 1 core each", results["orad_2_pinned_processes"]),
+    rows = [  # (name, updates/s, limit layout)
+        ("orad TD3+BC, 1 seed, 1 process (2 threads)", results["orad_1_seed"], 1),
+        ("orad TD3+BC, 5 seeds vmapped, 1 process", results["orad_5_seeds_vmapped"], 1),
+        ("orad TD3+BC, 2 processes pinned 1 core each", results["orad_2_pinned_processes"], 2),
     ]
+    if peer:
+        rows.append(("d3rlpy TD3PlusBC (PyTorch, 2 threads)", peer_rate, 1))
     lines = [
         f"Machine: {cpu_name()}, {os.cpu_count()} cores; {date.today().isoformat()}; JAX {jax.__version__}"
         + (f"; d3rlpy {peer['version']} on torch {peer['torch']}" if peer else "; d3rlpy venv missing (not run)"),
@@ -106,16 +108,21 @@ def main() -> None:
         "Command: `.venv/bin/python benchmarks/td3bc_speed.py` (dataset hopper-standin, batch 256, 256-256 nets, "
         f"{args.steps} steps per timed repeat, median of {args.repeats}, compile excluded)",
         "",
-        "| configuration | updates/s (total) | vs d3rlpy | of arithmetic floor |",
-        "|---|---:|---:|---:|",
+        "| configuration | updates/s (total) | vs d3rlpy | limit (layout) | of the limit |",
+        "|---|---:|---:|---|---:|",
     ]
-    lines += [f"| {name} | {rate:.0f} | {ratio(rate)} | {rate / floor:.0%} |" for name, rate in rows]
-    if peer:
-        lines.append(f"| d3rlpy TD3PlusBC (PyTorch, 2 threads) | {peer_rate:.0f} | 1.00x | {peer_rate / floor:.0%} |")
+    lines += [f"| {name} | {rate:.0f} | {ratio(rate)} | {limit[layout].updates_per_s(flops):.0f} "
+              f"({limit[layout].layout}) | {limit[layout].share(rate, flops)} |" for name, rate, layout in rows]
     lines += [
         "",
-        f"Arithmetic floor: {flops / 1e6:.0f} MFLOP of matmuls per update (from the network shapes) at the measured "
-        f"{gflops:.0f} GFLOP/s of a 256x256x256 float32 matmul on 2 threads = {floor:.0f} updates/s.",
+        f"FLOPs per update: {flops / 1e6:.0f} MFLOP as XLA counts them on the compiled 1-seed update (matmuls and "
+        f"element-wise work; the 5-seed program: {vmapped_flops / 1e6:.0f} MFLOP per seed). d3rlpy's row uses the "
+        "same count (the same method). Limits, the best float32 GEMM rate of each layout "
+        "(`benchmarks/machine_limit.py`, probed before and after the rows, the higher used):",
+        "",
+        *[f"- {lim.describe()}" for lim in limit.values()],
+        "",
+        machine_limit.NOTE,
     ]
     write_section(ROOT / "docs" / "BENCHMARKS.md", "td3bc-speed", "TD3+BC training throughput", "\n".join(lines))
 
