@@ -67,7 +67,7 @@ def _summary(root, name="paper") -> dict:
 def test_every_table_and_figure_is_written_and_the_report_names_them(report):
     root, _, stdout = report
     for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "training_cost.md",
-                 "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
+                 "paper_comparison.md", "claims.md", "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
         assert (root / "paper" / name).stat().st_size > 200, name
         assert name in stdout
     assert "\\begin{tabular}" in (root / "paper" / "table1.tex").read_text()

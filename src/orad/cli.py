@@ -798,6 +798,8 @@ def _add_report_command(commands) -> None:
         "  improvement.md      P(defended > undefended), clean and attacked\n"
         "  training_cost.md/.png   hours per 500k steps and updates/s per method\n"
         "  learning_curves.png clean score against step (specs with curve_every)\n"
+        "  paper_comparison.md the paper's per-dataset rows and Table 1 against orad's CIs, cell by cell\n"
+        "  claims.md           each claim of the paper about TD3+BC: reproduced / not reproduced / inconclusive\n"
         "  summary.json        every number\n\n"
         "example: orad report runs/sweeps/quick/results.sqlite --out docs/results/quick",
         formatter_class=argparse.RawDescriptionHelpFormatter,

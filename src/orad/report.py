@@ -26,6 +26,8 @@ Written:
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
     paper_comparison.md      the store against the paper's reported numbers, cell by cell (report_paper.py)
+    claims.md                each claim of the paper's Section 5 about TD3+BC, reproduced / not reproduced /
+                             inconclusive by bootstrap CIs, with the rule of each verdict (report_claims.py)
     summary.json             every number above, and the protocol every table and figure states
 """
 
@@ -99,9 +101,13 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     from orad import report_paper
 
     summary["paper_comparison"] = report_paper.compare(data, reps)
+    from orad import report_claims
+
+    summary["claims"] = report_claims.check(data, reps)
 
     fileio.write_json(out / "summary.json", summary)
     (out / "paper_comparison.md").write_text(report_paper.render(summary["paper_comparison"], data))
+    (out / "claims.md").write_text(report_claims.render(summary["claims"], data))
     (out / "table1.md").write_text(_table1(summary, data, markdown=True))
     (out / "table1.tex").write_text(_table1(summary, data, markdown=False))
     (out / "aggregate.md").write_text(_aggregate_table(summary, data))

@@ -106,3 +106,47 @@ def performance_profile(scores: Mapping[str, np.ndarray], thresholds: np.ndarray
     np.random.seed(seed)
     profiles, cis = rly.create_performance_profile(checked, np.asarray(thresholds, dtype=np.float64), reps=reps)
     return {name: (np.asarray(profiles[name]), np.asarray(cis[name])) for name in checked}
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """IQM(x) against IQM(y): both values, their difference and x's relative change, each difference with a 95%
+    stratified-bootstrap CI. `relative` is None when a resampled IQM(y) is not positive (a ratio is then
+    meaningless)."""
+
+    x: float
+    y: float
+    difference: Estimate
+    relative: Estimate | None
+
+
+def compare_iqm(x: np.ndarray, y: np.ndarray, paired: bool, reps: int = 2_000, seed: int = 0) -> Comparison:
+    """IQM(x) - IQM(y) and IQM(x) / IQM(y) - 1 for (runs, tasks) matrices over the same tasks. Runs are
+    resampled within each task; `paired` (the same runs scored two ways, e.g. clean and attacked) resamples the
+    same rows of x and y, so what both share cancels; otherwise (two methods' runs) each is resampled on its
+    own."""
+    from scipy.stats import trim_mean
+
+    checked = _check({"x": x, "y": y})
+    x, y = checked["x"], checked["y"]
+    if x.shape[1] != y.shape[1]:
+        raise ConfigError("comparing IQMs needs the same tasks (columns) for both")
+    if paired and x.shape != y.shape:
+        raise ConfigError(f"a paired comparison needs the same runs for both (got {x.shape} and {y.shape})")
+    rng = np.random.default_rng(seed)
+
+    def resample(matrix, rows):  # (reps, runs, tasks): per rep and task, runs drawn with replacement
+        return np.take_along_axis(matrix[None], rows, axis=1)
+
+    rows_x = rng.integers(0, x.shape[0], (reps, *x.shape))
+    rows_y = rows_x if paired else rng.integers(0, y.shape[0], (reps, *y.shape))
+    iqm = lambda m: trim_mean(m.reshape(m.shape[0], -1), 0.25, axis=1)  # noqa: E731  per rep
+    bx, by = iqm(resample(x, rows_x)), iqm(resample(y, rows_y))
+    px, py = float(trim_mean(x.ravel(), 0.25)), float(trim_mean(y.ravel(), 0.25))
+
+    def estimate(point, samples):
+        low, high = np.percentile(samples, [2.5, 97.5])
+        return Estimate(float(point), float(low), float(high))
+
+    relative = estimate(px / py - 1, bx / by - 1) if py > 0 and (by > 0).all() else None
+    return Comparison(px, py, estimate(px - py, bx - by), relative)

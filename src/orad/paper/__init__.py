@@ -2,6 +2,7 @@
 
     table1_rows()    Table 1: IQM over the three walker2d datasets, per algorithm (undefended), per attack
     appendix_rows()  the appendix's TD3+BC tables: mean and std over 5 seeds per dataset, defense and attack
+    text()           the IQMs Section 5's text gives for TD3+BC over the nine datasets (the claims' numbers)
 
 Every number carries the table it comes from (`SOURCES`); see scores.toml for the protocol behind them.
 """
@@ -58,3 +59,8 @@ def appendix_mean(defense: str, datasets: list[str]) -> dict | None:
     if not datasets or any(d not in rows for d in datasets):
         return None
     return {k: sum(rows[d].values[k] for d in datasets) / len(datasets) for k in ("clean", *PAPER_ATTACKS)}
+
+
+def text() -> dict:
+    """{"datasets": the nine, "attacks": {evaluation: IQM}, "under_attack": {defense: IQM}} from Section 5."""
+    return _data()["text"]

@@ -1,0 +1,227 @@
+"""`claims.md`: each claim of the paper's Section 5 about TD3+BC, checked against a store by bootstrap CIs.
+
+The claims, in the paper's order, all at its eps (0.05) and over its four attacks:
+  1. every attack lowers the score (IQM over the nine datasets: random -18%, actor -39%, critic -57%, robust
+     critic -63%);
+  2. the attacks rank robust critic > critic > actor > random (in strength, i.e. lowest score first);
+  3. both defenses raise the score under attack (actor +11%, critic +10%), and the actor defense the most;
+  4. the actor defense beats the baseline under attack on every dataset type;
+  5. the critic defense does not improve on expert or medium-replay data, and does on medium-expert;
+  6. (the abstract) the defenses improve the policy in clean environments too.
+"Under attack" pools the four attacks: each (attack, dataset) is a task and the IQM is over runs x tasks. The
+text does not say what it pooled; this is the reading closest to its Figure 2 ("evaluated with various
+attacks"). Every estimate is an IQM with a 95% stratified-bootstrap CI of the difference (stats.compare_iqm):
+paired for two evaluations of the same runs, unpaired for two methods.
+
+Verdict rules, so a reader can check each one from the numbers in the table (a comparison with fewer than
+MIN_RUNS runs per dataset on either side is inconclusive whatever its CI: a bootstrap of one run has no spread):
+  "A lower than B" (or higher): reproduced when the CI of IQM(A) - IQM(B) lies entirely below 0 (above);
+      not reproduced when it lies entirely on the other side; inconclusive when it holds 0.
+  "A does not improve over B": reproduced when the CI of the relative change lies entirely below +2% (no gain
+      beyond noise-level); not reproduced when the CI of the difference lies entirely above 0; else
+      inconclusive (with few seeds, the usual outcome: absence of a gain is hard to show).
+  A claim made of several comparisons (the ranking; "every dataset type") is reproduced when all of them are,
+  not reproduced when any is, else inconclusive.
+Separately, each row says whether the paper's own relative change lies inside orad's CI of it: the direction
+is what carries over from D4RL's datasets and 500k steps to orad's; the size need not.
+A claim is only checked over datasets every method involved has; rows say how many of the paper's nine.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orad import paper, stats
+from orad.report_data import Collected, dataset_type, evaluation_name, protocol_caption, score_matrix
+
+FLAT = 0.02  # "does not improve": a gain of under 2% counts as none
+NULL_CLAIM = "no gain"
+MIN_RUNS = 2  # fewer runs per dataset than this: no verdict but inconclusive
+
+
+def _direction(difference: stats.Estimate, sense: str) -> str:
+    """Verdict for 'x lower than y' (sense 'lower') or 'x higher than y' (sense 'higher')."""
+    below, above = difference.high < 0, difference.low > 0
+    if sense == "lower":
+        return "reproduced" if below else "not reproduced" if above else "inconclusive"
+    if sense == "higher":
+        return "reproduced" if above else "not reproduced" if below else "inconclusive"
+    raise ValueError(sense)
+
+
+def _no_gain(comparison: stats.Comparison) -> str:
+    if comparison.difference.low > 0:
+        return "not reproduced"
+    if comparison.relative is not None and comparison.relative.high < FLAT:
+        return "reproduced"
+    return "inconclusive"
+
+
+def combine(verdicts: list[str]) -> str:
+    if verdicts and all(v == "reproduced" for v in verdicts):
+        return "reproduced"
+    if "not reproduced" in verdicts:
+        return "not reproduced"
+    return "inconclusive"
+
+
+def _pooled(cells: dict, evaluations: list[str], datasets: list[str]) -> np.ndarray | None:
+    """(runs, evaluations x datasets) scores; None when one is missing."""
+    parts = [score_matrix(cells, e, datasets) for e in evaluations]
+    if not parts or any(p is None for p in parts):
+        return None
+    runs = min(p.shape[0] for p in parts)
+    return np.concatenate([p[:runs] for p in parts], axis=1)
+
+
+def _td3bc_methods(data: Collected) -> dict[str, str]:
+    """{defense: method} for TD3+BC undefended and each defense trained with the paper's example attack."""
+    found = {}
+    for method, meta in data.methods.items():
+        if meta["algo"] != "td3bc" or "; " in method:  # a defense made with other conventions: not the paper's
+            continue
+        if meta["defense"] == "none" or meta["training_attack"] == meta["defense"]:
+            found.setdefault(meta["defense"], method)
+    return found
+
+
+def check(data: Collected, reps: int) -> dict:
+    """{"claims": [...], "not_checked": [...]}: each claim with its comparisons (numbers and verdicts)."""
+    out: dict = {"claims": [], "not_checked": []}
+    methods = _td3bc_methods(data)
+    if "none" not in methods:
+        out["not_checked"].append("every claim: the store has no undefended TD3+BC runs")
+        return out
+    eps = paper.PAPER_EPS
+    attacked = [evaluation_name(a, eps) for a in paper.PAPER_ATTACKS]
+    text = paper.text()
+    base = data.cells[methods["none"]]
+    have = lambda *ms: [d for d in text["datasets"] if all(d in data.cells[m] for m in ms)]  # noqa: E731
+
+    def row(label, x, y, paired, sense, paper_change, datasets, of=len(text["datasets"])):
+        if x is None or y is None:
+            return None
+        c = stats.compare_iqm(x, y, paired, reps=reps)
+        verdict = _no_gain(c) if sense == NULL_CLAIM else _direction(c.difference, sense)
+        if min(x.shape[0], y.shape[0]) < MIN_RUNS:  # one run per dataset: the bootstrap has no spread to show
+            verdict = "inconclusive"
+        inside = None
+        if paper_change is not None and c.relative is not None:
+            inside = c.relative.low <= paper_change <= c.relative.high
+        return {"comparison": label, "expects": sense, "x": c.x, "y": c.y, "difference": c.difference.as_dict(),
+                "relative": c.relative.as_dict() if c.relative else None, "paper_change": paper_change,
+                "paper_inside": inside, "verdict": verdict, "datasets": len(datasets), "of": of, "runs": [int(x.shape[0]), int(y.shape[0])]}
+
+    def claim(number, statement, rows):
+        rows = [r for r in rows if r is not None]
+        if not rows:
+            out["not_checked"].append(f"claim {number} ({statement}): the store lacks the runs or evaluations")
+            return
+        out["claims"].append({"number": number, "statement": statement, "rows": rows,
+                              "verdict": combine([r["verdict"] for r in rows])})
+
+    p = text["attacks"]
+    nine = have(methods["none"])
+    clean = score_matrix(base, "clean", nine) if nine else None
+    claim(1, "every attack lowers TD3+BC's score", [
+        row(f"{a} vs clean", score_matrix(base, evaluation_name(a, eps), nine), clean, True, "lower",
+            p[a] / p["clean"] - 1, nine) for a in ("random", "actor", "critic", "robust_critic")] if nine else [])
+    order = ("robust_critic", "critic", "actor", "random")  # strongest first: lowest score first
+    claim(2, "attack strength: robust critic > critic > actor > random", [
+        row(f"{a} vs {b}", score_matrix(base, evaluation_name(a, eps), nine),
+            score_matrix(base, evaluation_name(b, eps), nine), True, "lower", p[a] / p[b] - 1, nine)
+        for a, b in zip(order, order[1:])] if nine else [])
+
+    u, stated = text["under_attack"], text["under_attack_stated_change"]
+    rows3 = []
+    for defense in ("actor", "critic"):
+        if defense in methods:
+            both = have(methods["none"], methods[defense])
+            rows3.append(row(f"{defense} defense vs TD3+BC, under attack",
+                             _pooled(data.cells[methods[defense]], attacked, both), _pooled(base, attacked, both),
+                             False, "higher", stated[defense], both) if both else None)
+    if {"actor", "critic"} <= methods.keys():
+        both = have(methods["actor"], methods["critic"])
+        rows3.append(row("actor defense vs critic defense, under attack",
+                         _pooled(data.cells[methods["actor"]], attacked, both),
+                         _pooled(data.cells[methods["critic"]], attacked, both), False, "higher",
+                         u["actor"] / u["critic"] - 1, both) if both else None)
+    claim(3, "both defenses raise the score under attack (actor +11%, critic +10%), the actor defense the most",
+          rows3)
+    if out["claims"] and out["claims"][-1]["number"] == 3:
+        out["claims"][-1]["note"] = (
+            f"The paper's column holds its stated +11% and +10%; its stated IQMs give +"
+            f"{100 * (u['actor'] / u['none'] - 1):.1f}% ({u['actor']}/{u['none']}) and +"
+            f"{100 * (u['critic'] / u['none'] - 1):.1f}% ({u['critic']}/{u['none']}), and "
+            f"{100 * (u['actor'] / u['critic'] - 1):+.1f}% for actor against critic defense.")
+
+    def by_type(defense):
+        both = have(methods["none"], methods[defense]) if defense in methods else []
+        return {t: [d for d in both if dataset_type(d) == t] for t in ("expert", "medium-expert", "medium-replay")}
+
+    if "actor" in methods:
+        claim(4, "the actor defense beats TD3+BC under attack on every dataset type", [
+            row(f"actor defense vs TD3+BC on {t}, under attack", _pooled(data.cells[methods["actor"]], attacked, ds),
+                _pooled(base, attacked, ds), False, "higher", None, ds, 3) if ds else None
+            for t, ds in by_type("actor").items()])
+    else:
+        out["not_checked"].append("claim 4 (the actor defense on every dataset type): the store has no actor "
+                                  "defense trained with the actor attack")
+    if "critic" in methods:
+        types = by_type("critic")
+        claim(5, "the critic defense does not improve on expert or medium-replay data, and does on medium-expert", [
+            row(f"critic defense vs TD3+BC on {t}, under attack", _pooled(data.cells[methods["critic"]], attacked, ds),
+                _pooled(base, attacked, ds), False, "higher" if t == "medium-expert" else NULL_CLAIM, None, ds, 3)
+            if ds else None for t, ds in types.items()])
+    else:
+        out["not_checked"].append("claim 5 (the critic defense per dataset type): the store has no critic defense "
+                                  "trained with the critic attack")
+    claim(6, "the defenses also improve TD3+BC in clean environments", [
+        row(f"{d} defense vs TD3+BC, clean", score_matrix(data.cells[methods[d]], "clean", ds),
+            score_matrix(base, "clean", ds), False, "higher", None, ds) if (ds := have(methods["none"], methods[d]))
+        else None for d in ("actor", "critic") if d in methods])
+    for claim_ in out["claims"]:
+        claim_["partial"] = any(r["datasets"] < r["of"] for r in claim_["rows"])
+    return out
+
+
+def _number(value: float) -> str:
+    return f"{value:.1f}"
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:+.0f}%"
+
+
+def render(checked: dict, data: Collected) -> str:
+    parts = ["# The paper's claims about TD3+BC, checked against this store", "",
+             protocol_caption(data.protocol), "",
+             "Each row: IQM of x and of y (normalized scores), x - y and x's relative change with 95% "
+             "stratified-bootstrap CIs, the paper's relative change and whether it lies inside orad's CI, and the "
+             "verdict by the rules below. Under attack = the paper's four attacks at eps "
+             f"{paper.PAPER_EPS} pooled (each attack x dataset a task).", "",
+             "Rules: 'x lower/higher than y' is reproduced when the CI of x - y lies entirely below/above 0, not "
+             "reproduced when entirely on the other side, else inconclusive. 'No gain' is reproduced when the CI "
+             f"of the relative change lies below +{100 * FLAT:.0f}%, not reproduced when the CI of x - y lies "
+             "above 0, else inconclusive. A claim is reproduced when all its rows are, not reproduced when any "
+             "row is.", ""]
+    for c in checked["claims"]:
+        partial = " (on fewer datasets than the paper's: provisional)" if c["partial"] else ""
+        parts += [f"## Claim {c['number']}: {c['statement']} -- **{c['verdict']}**{partial}", ""]
+        if c.get("note"):
+            parts += [c["note"], ""]
+        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] | paper | paper inside CI "
+                  "| datasets | runs per dataset (x / y) | verdict |",
+                  "|---|---|---:|---:|---|---|---:|---|---:|---:|---|"]
+        for r in c["rows"]:
+            d, rel = r["difference"], r["relative"]
+            relative = f"{_percent(rel['value'])} [{_percent(rel['low'])}, {_percent(rel['high'])}]" if rel else "-"
+            inside = "-" if r["paper_inside"] is None else ("yes" if r["paper_inside"] else "no")
+            expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
+            parts.append(f"| {r['comparison']} | {expects} | {_number(r['x'])} | {_number(r['y'])} | {_number(d['value'])} "
+                         f"[{_number(d['low'])}, {_number(d['high'])}] | {relative} | {_percent(r['paper_change'])} "
+                         f"| {inside} | {r['datasets']} of {r['of']} | {r['runs'][0]} / {r['runs'][1]} | {r['verdict']} |")
+        parts.append("")
+    if checked["not_checked"]:
+        parts += ["## Not checked", ""] + [f"- {line}" for line in checked["not_checked"]] + [""]
+    return "\n".join(parts)

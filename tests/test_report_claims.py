@@ -1,0 +1,149 @@
+"""claims.md (orad.report_claims): the paper's Section 5 claims checked on a real SQLite store filled with known
+scores, whose verdicts are fixed by construction; the paired/unpaired IQM comparison against its definition;
+and the verdict rules themselves."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import trim_mean
+
+from orad import paper, report_claims, report_data, stats
+from orad.experiments.spec import TrainJob
+from orad.experiments.store import Store
+from orad.report_claims import FLAT, _direction, _no_gain, combine
+
+NINE = paper.text()["datasets"]
+SEEDS = [0, 1, 2]
+DROP = {"clean": 0.0, "random": 5.0, "actor": 15.0, "critic": 25.0, "robust_critic": 35.0}
+
+
+def _score(job: TrainJob, attack: str) -> float:
+    """Undefended: each attack lowers the score by a fixed amount, in the paper's order. The actor defense keeps
+    half of it (and +3 clean); the critic defense keeps 70% on medium-expert, loses 15 more on the other types
+    (no gain there) and is 10 lower clean."""
+    base = 50 + 4 * NINE.index(job.dataset) + 3 * job.seed
+    drop = DROP[attack]
+    if job.defense == "actor":
+        return base + 3 if attack == "clean" else base - 0.5 * drop
+    if job.defense == "critic":
+        if attack == "clean":
+            return base - 10
+        return base - 0.3 * drop if job.dataset.endswith("-medium-expert") else base - drop - 15
+    return base - drop
+
+
+def _fill(path, jobs) -> None:
+    store = Store(path)
+    store.add_jobs("claims", jobs)
+    while (job := store.claim()) is not None:
+        for attack in DROP:
+            eps = 0.0 if attack == "clean" else 0.05
+            score = _score(job, attack)
+            store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
+        store.finish(job.key, 10.0, 100.0, "nowhere")
+    store.close()
+
+
+@pytest.fixture(scope="module")
+def claims(tmp_path_factory):
+    root = tmp_path_factory.mktemp("claims")
+    jobs = [TrainJob("td3bc", d, "none", "", 0.0, s, 1000) for d in NINE for s in SEEDS]
+    jobs += [TrainJob("td3bc", d, defense, defense, 1.0, s, 1000) for defense in ("actor", "critic") for d in NINE
+             for s in SEEDS]
+    _fill(root / "results.sqlite", jobs)
+    data = report_data.collect(root / "results.sqlite")
+    checked = json.loads(json.dumps(report_claims.check(data, 300)))  # as summary.json holds it
+    return {c["number"]: c for c in checked["claims"]}, report_claims.render(checked, data), jobs
+
+
+def test_attack_claims_follow_the_known_drops_and_carry_the_papers_numbers(claims):
+    by_number, text, jobs = claims
+    one, two = by_number[1], by_number[2]
+    assert one["verdict"] == two["verdict"] == "reproduced" and not one["partial"]
+    critic = next(r for r in one["rows"] if r["comparison"] == "critic vs clean")
+    undefended = [j for j in jobs if j.defense == "none"]
+    assert critic["x"] == pytest.approx(trim_mean([_score(j, "critic") for j in undefended], 0.25))
+    assert critic["difference"]["value"] == pytest.approx(-25.0)
+    # Paired: the same runs under both evaluations, a constant drop: the CI has no width.
+    assert critic["difference"]["low"] == pytest.approx(-25.0) and critic["difference"]["high"] == pytest.approx(-25.0)
+    assert critic["paper_change"] == pytest.approx(37 / 87 - 1)
+    assert (critic["datasets"], critic["of"], critic["runs"]) == (9, 9, [3, 3])
+    assert [r["comparison"] for r in two["rows"]] == ["robust_critic vs critic", "critic vs actor", "actor vs random"]
+    assert "## Claim 2: attack strength: robust critic > critic > actor > random -- **reproduced**" in text
+
+
+def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
+    by_number, text, _ = claims
+    three = {r["comparison"]: r for r in by_number[3]["rows"]}
+    assert three["actor defense vs TD3+BC, under attack"]["verdict"] == "reproduced"
+    assert three["actor defense vs TD3+BC, under attack"]["paper_change"] == 0.11  # the paper's stated +11%
+    assert by_number[4]["verdict"] == "reproduced" and len(by_number[4]["rows"]) == 3
+    five = {r["comparison"]: r for r in by_number[5]["rows"]}
+    assert five["critic defense vs TD3+BC on medium-expert, under attack"]["verdict"] == "reproduced"
+    assert five["critic defense vs TD3+BC on expert, under attack"]["verdict"] == "reproduced"  # no gain
+    assert five["critic defense vs TD3+BC on expert, under attack"]["relative"]["high"] < FLAT
+    six = {r["comparison"]: r for r in by_number[6]["rows"]}
+    assert six["actor defense vs TD3+BC, clean"]["verdict"] == "reproduced"
+    assert six["critic defense vs TD3+BC, clean"]["verdict"] == "not reproduced"  # 10 lower by construction
+    assert by_number[6]["verdict"] == "not reproduced"
+    # Whatever the pooled numbers give, each verdict is the documented rule applied to the CI shown.
+    for claim in by_number.values():
+        for row in claim["rows"]:
+            d, rel = row["difference"], row["relative"]
+            if row["expects"] == "no gain":
+                expected = ("not reproduced" if d["low"] > 0 else "reproduced" if rel["high"] < FLAT
+                            else "inconclusive")
+            else:
+                sign = 1 if row["expects"] == "higher" else -1
+                low, high = sorted((sign * d["low"], sign * d["high"]))
+                expected = "reproduced" if low > 0 else "not reproduced" if high < 0 else "inconclusive"
+            assert row["verdict"] == expected, row
+        assert claim["verdict"] == combine([r["verdict"] for r in claim["rows"]])
+    assert "+7.5% (57/53)" in text  # the paper's stated IQMs do not give its stated +11%
+
+
+def test_one_run_per_dataset_gives_no_verdict(tmp_path):
+    jobs = [TrainJob("td3bc", "hopper-expert", "none", "", 0.0, 0, 1000),
+            TrainJob("td3bc", "hopper-expert", "actor", "actor", 1.0, 0, 1000)]
+    _fill(tmp_path / "results.sqlite", jobs)
+    checked = report_claims.check(report_data.collect(tmp_path / "results.sqlite"), 200)
+    rows = [r for c in checked["claims"] for r in c["rows"]]
+    assert rows and all(r["verdict"] == "inconclusive" for r in rows)  # even the 25-point attack drop
+    assert all(c["partial"] for c in checked["claims"])
+    assert any("claim 5" in line for line in checked["not_checked"])  # no critic defense in this store
+
+
+def test_compare_iqm_against_its_definition():
+    rng = np.random.default_rng(0)
+    y = rng.normal(50, 5, (5, 4))
+    paired = stats.compare_iqm(0.8 * y, y, paired=True, reps=500)
+    assert paired.relative.value == pytest.approx(-0.2)
+    assert paired.relative.low == pytest.approx(-0.2) and paired.relative.high == pytest.approx(-0.2)
+    x = rng.normal(60, 5, (3, 4))
+    unpaired = stats.compare_iqm(x, y, paired=False, reps=500)
+    assert unpaired.x == pytest.approx(trim_mean(x.ravel(), 0.25))
+    assert unpaired.difference.value == pytest.approx(trim_mean(x.ravel(), 0.25) - trim_mean(y.ravel(), 0.25))
+    assert unpaired.difference.low < unpaired.difference.value < unpaired.difference.high
+    assert stats.compare_iqm(x, y, paired=False, reps=500) == unpaired  # seeded: the same intervals
+    assert stats.compare_iqm(y - 100, y, paired=True, reps=200).relative is not None
+    assert stats.compare_iqm(y, y - 100, paired=True, reps=200).relative is None  # IQM(y) <= 0: no ratio
+    with pytest.raises(Exception, match="same runs"):
+        stats.compare_iqm(x, y, paired=True)
+
+
+def test_verdict_rules():
+    e = stats.Estimate
+    assert _direction(e(-3, -5, -1), "lower") == "reproduced"
+    assert _direction(e(3, 1, 5), "lower") == "not reproduced"
+    assert _direction(e(-1, -4, 2), "lower") == "inconclusive"
+    assert _direction(e(3, 1, 5), "higher") == "reproduced"
+    gain = stats.Comparison(55, 50, e(5, 1, 9), e(0.1, 0.02, 0.18))
+    flat = stats.Comparison(50, 50, e(0, -3, 0.5), e(0.0, -0.06, 0.01))
+    unclear = stats.Comparison(51, 50, e(1, -3, 5), e(0.02, -0.06, 0.1))
+    assert (_no_gain(gain), _no_gain(flat), _no_gain(unclear)) == ("not reproduced", "reproduced", "inconclusive")
+    assert combine(["reproduced", "reproduced"]) == "reproduced"
+    assert combine(["reproduced", "inconclusive"]) == "inconclusive"
+    assert combine(["inconclusive", "not reproduced"]) == "not reproduced"
