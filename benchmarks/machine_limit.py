@@ -248,7 +248,10 @@ def main() -> None:
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--backends", default="xla,numpy", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    sizes = tuple(int(n) for n in args.sizes.split(","))
+    try:
+        sizes = tuple(int(n) for n in args.sizes.split(","))
+    except ValueError:
+        parser.error(f"--sizes must be comma-separated integers (got {args.sizes!r})")
     if args.child:
         import importlib
         import importlib.util
@@ -261,7 +264,12 @@ def main() -> None:
         sys.stdin.readline()
         print(json.dumps(_report(sizes, backends)))
         return
-    limit = measure(args.processes, sizes)
+    if args.processes < 1 or any(n < 1 for n in sizes):
+        parser.error("--processes and --sizes must be positive")
+    try:
+        limit = measure(args.processes, sizes)
+    except ValueError as err:
+        parser.error(str(err))
     print(limit.describe())
 
 
