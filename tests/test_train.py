@@ -27,10 +27,26 @@ def test_run_directory_holds_metrics_checkpoint_policy_and_result(trained_run):
             assert np.isfinite(row[key])
     result = json.loads(run.result_file.read_text())
     assert result["steps"] == 2000 and result["seeds"] == [0, 1] and result["updates_per_s"] > 0
+    # The steady rate: the median of the logged chunks' rates, summed over the two seeds.
+    chunk_rates = [r["steps_per_s"] for r in rows if r["seed"] == 0]
+    assert result["updates_per_s"] == pytest.approx(2 * np.median(chunk_rates))
     from orad import checkpoint
 
     assert checkpoint.read_meta(run.checkpoint_file)["step"] == 2000  # the last two checkpoints are kept
     assert checkpoint.read_meta(run.previous_checkpoint_file)["step"] == 1000
+
+
+def test_a_pause_mid_run_does_not_lower_the_reported_training_rate(tmp_path):
+    """A process stopped during one chunk (SIGSTOP, a suspend) makes that chunk slow; the run's updates/s is the
+    median chunk rate, so it stays the steady rate, while wall_clock_s keeps the whole time."""
+    from orad.training import _steady_rate
+
+    run = RunDir.at(tmp_path)
+    rows = [{"step": 1000 * (i + 1), "seed": seed, "steps_per_s": rate}
+            for i, rate in enumerate([150.0, 300.0, 310.0, 1.0, 305.0]) for seed in (3, 4)]  # 1.0: paused
+    run.append_metrics(rows)
+    assert _steady_rate(run, 5000, (3, 4), elapsed=1000.0) == pytest.approx(2 * 300.0)
+    assert _steady_rate(RunDir.at(tmp_path / "no-metrics"), 5000, (3,), elapsed=100.0) == pytest.approx(50.0)
 
 
 def test_policy_acts_on_raw_observations(trained_run, small_dataset_path):

@@ -220,7 +220,9 @@ def _improvement_table(summary: dict) -> str:
 
 def _cost_table(summary: dict) -> str:
     lines = ["Training cost per method (this machine's runs; the paper: TD3+BC 3.05 h, actor defense 4.55 h, "
-             "critic defense 5.56 h per 500k steps on its GPU). " + summary["protocol_caption"], "",
+             "critic defense 5.56 h per 500k steps on its GPU). updates/s is each run's steady rate (the median "
+             "of its logged chunks: time the process was stopped is not counted); the wall-clock is the whole "
+             "training loop. " + summary["protocol_caption"], "",
              "| method | runs | updates/s | hours per 500k steps | mean wall-clock of a run (s) |",
              "|---|---:|---:|---:|---:|"]
     for m, c in summary["training_cost"].items():

@@ -68,8 +68,8 @@ class TrainResult:
     run_dir: Path
     steps: int
     seeds: tuple[int, ...]
-    wall_clock_s: float
-    updates_per_s: float  # gradient steps per second summed over seeds
+    wall_clock_s: float  # the training loop's time, anything that stopped the process included
+    updates_per_s: float  # steady-state gradient steps per second summed over seeds (see _steady_rate)
     final_metrics: list[dict]
     resumed_from: int | None  # step this invocation resumed from, if any
 
@@ -409,12 +409,23 @@ def _write_config(run: RunDir, config: TrainConfig, algo_config, tracking, fmt: 
         (run.path / f"config.{other}").unlink(missing_ok=True)
 
 
+def _steady_rate(run: RunDir, step: int, seeds, elapsed: float) -> float:
+    """Gradient steps per second summed over seeds: the median over the run's logged chunks of their rate. A
+    process stopped mid-run (SIGSTOP, a laptop's suspend, a machine shared with a heavier job for a while)
+    inflates the chunks it spans, not the median, so the training-cost tables do not count the pause; neither
+    does the first chunk's compile. Without logged chunks: steps over the loop's whole time."""
+    rates = [row["steps_per_s"] for row in run.read_metrics() if row.get("seed") == seeds[0] and "steps_per_s" in row]
+    if rates:
+        return float(np.median(rates)) * len(seeds)
+    return step * len(seeds) / elapsed if elapsed else 0.0
+
+
 def _write_result(run: RunDir, step: int, seeds, elapsed: float, last_metrics: list[dict]) -> dict:
     result = {
         "steps": step,
         "seeds": list(seeds),
         "wall_clock_s": elapsed,
-        "updates_per_s": step * len(seeds) / elapsed if elapsed else 0.0,
+        "updates_per_s": _steady_rate(run, step, seeds, elapsed),
         "final_metrics": last_metrics,
         "orad_version": __version__,
     }
