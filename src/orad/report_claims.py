@@ -110,7 +110,8 @@ def check(data: Collected, reps: int) -> dict:
             inside = c.relative.low <= paper_change <= c.relative.high
         return {"comparison": label, "expects": sense, "x": c.x, "y": c.y, "difference": c.difference.as_dict(),
                 "relative": c.relative.as_dict() if c.relative else None, "paper_change": paper_change,
-                "paper_inside": inside, "verdict": verdict, "datasets": len(datasets), "of": of, "runs": [int(x.shape[0]), int(y.shape[0])]}
+                "paper_inside": inside, "verdict": verdict, "datasets": len(datasets), "of": of,
+                "runs": [int(x.shape[0]), int(y.shape[0])]}
 
     def claim(number, statement, rows):
         rows = [r for r in rows if r is not None]
@@ -210,17 +211,19 @@ def render(checked: dict, data: Collected) -> str:
         parts += [f"## Claim {c['number']}: {c['statement']} -- **{c['verdict']}**{partial}", ""]
         if c.get("note"):
             parts += [c["note"], ""]
-        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] | paper | paper inside CI "
-                  "| datasets | runs per dataset (x / y) | verdict |",
+        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] | paper "
+                  "| paper inside CI | datasets | runs per dataset (x / y) | verdict |",
                   "|---|---|---:|---:|---|---|---:|---|---:|---:|---|"]
         for r in c["rows"]:
             d, rel = r["difference"], r["relative"]
             relative = f"{_percent(rel['value'])} [{_percent(rel['low'])}, {_percent(rel['high'])}]" if rel else "-"
             inside = "-" if r["paper_inside"] is None else ("yes" if r["paper_inside"] else "no")
             expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
-            parts.append(f"| {r['comparison']} | {expects} | {_number(r['x'])} | {_number(r['y'])} | {_number(d['value'])} "
-                         f"[{_number(d['low'])}, {_number(d['high'])}] | {relative} | {_percent(r['paper_change'])} "
-                         f"| {inside} | {r['datasets']} of {r['of']} | {r['runs'][0]} / {r['runs'][1]} | {r['verdict']} |")
+            cells = [r["comparison"], expects, _number(r["x"]), _number(r["y"]),
+                     f"{_number(d['value'])} [{_number(d['low'])}, {_number(d['high'])}]", relative,
+                     _percent(r["paper_change"]), inside, f"{r['datasets']} of {r['of']}",
+                     f"{r['runs'][0]} / {r['runs'][1]}", r["verdict"]]
+            parts.append("| " + " | ".join(cells) + " |")
         parts.append("")
     if checked["not_checked"]:
         parts += ["## Not checked", ""] + [f"- {line}" for line in checked["not_checked"]] + [""]
