@@ -25,11 +25,12 @@ def test_xla_counts_a_product_as_two_flops_per_multiply_add():
 
 
 def test_the_limit_bounds_a_product_of_known_flops_measured_as_a_row():
-    limit = machine_limit.measure(1, sizes=(256, 512), peer=False)
+    limit = machine_limit.measure(1, sizes=(256, 384), peer=False)
     assert limit.processes == 1 and limit.readings == [limit.gflops]
-    assert limit.best.split()[0] in ("xla", "numpy") and limit.best.split()[1] in ("256^3", "512^3")
+    assert limit.best.split()[0] in ("xla", "numpy") and limit.best.split()[1] in ("256^3", "384^3")
     assert set(limit.by_library) == {"xla", "numpy"} and max(limit.by_library.values()) == limit.gflops
-    # The row: 20 chained 384^3 products, timed as the benchmarks time updates (best of 5, compile excluded).
+    # The row: 20 chained 384^3 products, timed as the benchmarks time updates (best of 5, compile excluded),
+    # its FLOPs counted by XLA as the benchmarks count an update's.
     n, reps = 384, 20
     x, w = jnp.full((n, n), 0.01), jnp.full((n, n), 0.01)
     step = lambda x, w: (x @ w) * 0.5  # noqa: E731
@@ -37,20 +38,28 @@ def test_the_limit_bounds_a_product_of_known_flops_measured_as_a_row():
     assert flops_per_update == gemm_flops(n, n, n) + n * n  # the product and the scaling
     loop = jax.jit(lambda x, w: jax.lax.fori_loop(0, reps, lambda i, x: step(x, w), x))
     loop(x, w).block_until_ready()
-    best = float("inf")
+
+    def row_rate():
+        best = float("inf")
+        for _ in range(5):
+            started = time.perf_counter()
+            loop(x, w).block_until_ready()
+            best = min(best, time.perf_counter() - started)
+        return reps / best
+
+    # Row and XLA probe of the same size, interleaved: the other cores' load (a test run beside this one) moves
+    # both alike. The row is the probe's own program, so it must come out at ~100% of that probe's rate: a FLOP
+    # count off by 2x (multiply-adds for FLOPs, say) or a rate in the wrong unit lands near 50% or 200%.
+    rates, probes = [], []
     for _ in range(5):
-        started = time.perf_counter()
-        loop(x, w).block_until_ready()
-        best = min(best, time.perf_counter() - started)
-    rate = reps / best
-    fraction = rate * flops_per_update / (limit.gflops * 1e9)
-    # A product between the probed sizes runs near the limit, never far above it: a FLOP count off by 2x (or a
-    # limit from the wrong layout) would land near 50% or 200%. Between 100% and 150% is noise on a shared CPU,
-    # which the tables flag.
-    print(f"row at {fraction:.0%} of {limit.describe()}")
-    assert 0.5 < fraction < 1.5, (rate, flops_per_update, limit.describe())
+        rates.append(row_rate())
+        probes.append(next(p["gflops"] for p in machine_limit.probe((n,), ("xla",))))
+    rate = max(rates)
+    same_size = rate * flops_per_update / (max(probes) * 1e9)
+    print(f"row at {same_size:.0%} of the same-size probe; limit: {limit.describe()}")
+    assert 0.65 < same_size < 1.5, (rates, probes, flops_per_update)
     cell = limit.share(rate, flops_per_update)
-    assert cell.endswith(" (!)") == (fraction > 1)
+    assert cell.endswith(" (!)") == (rate * flops_per_update > limit.gflops * 1e9)
 
 
 def test_a_share_above_the_limit_is_flagged():
