@@ -29,10 +29,10 @@ A claim is only checked over datasets every method involved has; rows say how ma
 
 from __future__ import annotations
 
-import numpy as np
 
 from orad import paper, stats
-from orad.report_data import Collected, dataset_type, evaluation_name, protocol_caption, score_matrix
+from orad.report_data import (Collected, dataset_type, evaluation_name, pooled_matrix, protocol_caption,
+                              score_matrix)
 
 FLAT = 0.02  # "does not improve": a gain of under 2% counts as none
 NULL_CLAIM = "no gain"
@@ -63,15 +63,6 @@ def combine(verdicts: list[str]) -> str:
     if "not reproduced" in verdicts:
         return "not reproduced"
     return "inconclusive"
-
-
-def _pooled(cells: dict, evaluations: list[str], datasets: list[str]) -> np.ndarray | None:
-    """(runs, evaluations x datasets) scores; None when one is missing."""
-    parts = [score_matrix(cells, e, datasets) for e in evaluations]
-    if not parts or any(p is None for p in parts):
-        return None
-    runs = min(p.shape[0] for p in parts)
-    return np.concatenate([p[:runs] for p in parts], axis=1)
 
 
 def _td3bc_methods(data: Collected) -> dict[str, str]:
@@ -139,13 +130,13 @@ def check(data: Collected, reps: int) -> dict:
         if defense in methods:
             both = have(methods["none"], methods[defense])
             rows3.append(row(f"{defense} defense vs TD3+BC, under attack",
-                             _pooled(data.cells[methods[defense]], attacked, both), _pooled(base, attacked, both),
+                             pooled_matrix(data.cells[methods[defense]], attacked, both), pooled_matrix(base, attacked, both),
                              False, "higher", stated[defense], both) if both else None)
     if {"actor", "critic"} <= methods.keys():
         both = have(methods["actor"], methods["critic"])
         rows3.append(row("actor defense vs critic defense, under attack",
-                         _pooled(data.cells[methods["actor"]], attacked, both),
-                         _pooled(data.cells[methods["critic"]], attacked, both), False, "higher",
+                         pooled_matrix(data.cells[methods["actor"]], attacked, both),
+                         pooled_matrix(data.cells[methods["critic"]], attacked, both), False, "higher",
                          u["actor"] / u["critic"] - 1, both) if both else None)
     claim(3, "both defenses raise the score under attack (actor +11%, critic +10%), the actor defense the most",
           rows3)
@@ -162,8 +153,8 @@ def check(data: Collected, reps: int) -> dict:
 
     if "actor" in methods:
         claim(4, "the actor defense beats TD3+BC under attack on every dataset type", [
-            row(f"actor defense vs TD3+BC on {t}, under attack", _pooled(data.cells[methods["actor"]], attacked, ds),
-                _pooled(base, attacked, ds), False, "higher", None, ds, 3) if ds else None
+            row(f"actor defense vs TD3+BC on {t}, under attack", pooled_matrix(data.cells[methods["actor"]], attacked, ds),
+                pooled_matrix(base, attacked, ds), False, "higher", None, ds, 3) if ds else None
             for t, ds in by_type("actor").items()])
     else:
         out["not_checked"].append("claim 4 (the actor defense on every dataset type): the store has no actor "
@@ -171,8 +162,8 @@ def check(data: Collected, reps: int) -> dict:
     if "critic" in methods:
         types = by_type("critic")
         claim(5, "the critic defense does not improve on expert or medium-replay data, and does on medium-expert", [
-            row(f"critic defense vs TD3+BC on {t}, under attack", _pooled(data.cells[methods["critic"]], attacked, ds),
-                _pooled(base, attacked, ds), False, "higher" if t == "medium-expert" else NULL_CLAIM, None, ds, 3)
+            row(f"critic defense vs TD3+BC on {t}, under attack", pooled_matrix(data.cells[methods["critic"]], attacked, ds),
+                pooled_matrix(base, attacked, ds), False, "higher" if t == "medium-expert" else NULL_CLAIM, None, ds, 3)
             if ds else None for t, ds in types.items()])
     else:
         out["not_checked"].append("claim 5 (the critic defense per dataset type): the store has no critic defense "

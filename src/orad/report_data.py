@@ -267,11 +267,20 @@ def _profile_matrices(data, methods: list[str]) -> dict:
     matrices: dict = {}
     for panel, names in {"clean": ["clean"], "attacked": data.attacked_evaluations}.items():
         for method in methods:
-            parts = [score_matrix(data.cells[method], n, data.datasets) for n in names]
-            if parts and all(p is not None for p in parts):
-                runs = min(p.shape[0] for p in parts)
-                matrices.setdefault(panel, {})[method] = np.concatenate([p[:runs] for p in parts], axis=1)
+            matrix = pooled_matrix(data.cells[method], names, data.datasets)
+            if matrix is not None:
+                matrices.setdefault(panel, {})[method] = matrix
     return matrices
+
+
+def pooled_matrix(cells: dict, evaluations: list[str], datasets: list[str]) -> np.ndarray | None:
+    """(runs, evaluations x datasets) scores of one method, each (evaluation, dataset) a task; None when one
+    of them is missing."""
+    parts = [score_matrix(cells, e, datasets) for e in evaluations]
+    if not parts or any(p is None for p in parts):
+        return None
+    runs = min(p.shape[0] for p in parts)
+    return np.concatenate([p[:runs] for p in parts], axis=1)
 
 
 def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
