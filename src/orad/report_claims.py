@@ -29,7 +29,6 @@ A claim is only checked over datasets every method involved has; rows say how ma
 
 from __future__ import annotations
 
-
 from orad import paper, stats
 from orad.report_data import (Collected, dataset_type, evaluation_name, pooled_matrix, protocol_caption,
                               score_matrix)
