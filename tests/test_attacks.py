@@ -135,17 +135,17 @@ def test_robust_critic_td_error_falls_during_its_fit(examined):
 
 def _worst_action_gap(q, params, obs, action, eps: float, key, starts: int = 16, steps: int = 20) -> float:
     """An independent, stronger search than the fit's inner max: many random starts in B(a, eps) ∩ [-1, 1],
-    each climbed by 20 small sign-gradient steps; the largest (Q(s, a^) - Q(s, a))^2 per row, averaged."""
+    each climbed by 20 small sign-gradient steps; the largest (Q(s, a^) - Q(s, a))^2 per row, averaged.
+    The starts climb as one compiled program (eagerly, each step's gradient was traced anew)."""
     lo, hi = jnp.maximum(action - eps, -1.0), jnp.minimum(action + eps, 1.0)
     q_clean = q(params, obs, action)
     gap = lambda a: (q(params, obs, a) - q_clean) ** 2  # noqa: E731
-    best = jnp.zeros(obs.shape[0])
-    for k in jax.random.split(key, starts):
-        a = jax.random.uniform(k, action.shape, minval=lo, maxval=hi)
-        for _ in range(steps):
-            a = jnp.clip(a + (eps / 8) * jnp.sign(jax.grad(lambda x: gap(x).sum())(a)), lo, hi)
-        best = jnp.maximum(best, gap(a))
-    return float(best.mean())
+
+    def climb(k):
+        step = lambda _, a: jnp.clip(a + (eps / 8) * jnp.sign(jax.grad(lambda x: gap(x).sum())(a)), lo, hi)  # noqa: E731
+        return gap(jax.lax.fori_loop(0, steps, step, jax.random.uniform(k, action.shape, minval=lo, maxval=hi)))
+
+    return float(jax.jit(jax.vmap(climb))(jax.random.split(key, starts)).max(axis=0).mean())
 
 
 @pytest.mark.slow
