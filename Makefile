@@ -5,7 +5,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test test-fast bench peer-venv lock clean
+.PHONY: install demo test test-fast check-results bench peer-venv lock clean
 
 install: $(STAMP)
 
@@ -30,6 +30,11 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow"
+
+# Every committed report in docs/results/ regenerated from its committed store alone and compared byte for
+# byte (CI runs it after the tests).
+check-results: $(STAMP)
+	$(BIN)/python docs/results/check_reports.py
 
 bench: $(STAMP) peer-venv
 	$(BIN)/python benchmarks/td3bc_speed.py

@@ -1,39 +1,46 @@
 #!/usr/bin/env bash
 # Issue 20's campaign: the paper-cpu preset, run in the background for as long as it takes, across sessions
 # and machines.
-#   bash benchmarks/paper_cpu.sh [CORES]        # default CORES=1: one pinned worker on the last core
-# The live store is runs/sweeps/paper-cpu/results.sqlite, run directories beside it (never committed). Every
-# 10 minutes a consistent copy (SQLite's online backup) is written to docs/results/paper-cpu/results.sqlite:
-# that copy is what gets committed. On a machine without the live store, the sweep starts from the copy:
-# finished runs and every stored evaluation are kept, runs that were in flight start again from step 0.
+#   bash benchmarks/paper_cpu.sh [CORES]   # run or resume it; default CORES=1: one pinned worker on the last core
+#   bash benchmarks/paper_cpu.sh publish   # before a commit: copy the store to docs/results/paper-cpu and
+#                                          # regenerate the report there from that copy alone
+# The live store is runs/sweeps/paper-cpu/results.sqlite, run directories beside it (never committed). `publish`
+# writes a consistent copy (SQLite's online backup, safe while the sweep writes) to
+# docs/results/paper-cpu/results.sqlite and then the report made from it, so the committed store and report
+# always belong together (`make check-results`, run by CI, regenerates the report and compares it byte for
+# byte). On a machine without the live store, the sweep starts from the committed copy: finished runs and
+# every stored evaluation are kept, runs that were in flight start again from step 0.
 set -u
 cd "$(dirname "$0")/.."
-cores=${1:-1}
 live=runs/sweeps/paper-cpu/results.sqlite
-copy=docs/results/paper-cpu/results.sqlite
-mkdir -p "$(dirname "$live")" "$(dirname "$copy")"
-if [ ! -f "$live" ] && [ -f "$copy" ]; then cp "$copy" "$live"; echo "live store started from $copy"; fi
-last=$(( $(nproc) - 1 )); first=$(( last - cores + 1 ))
-snapshot() {
-  .venv/bin/python - "$live" "$copy" <<'PY'
+folder=docs/results/paper-cpu
+copy=$folder/results.sqlite
+mkdir -p "$(dirname "$live")" "$folder"
+
+if [ "${1:-}" = publish ]; then
+  [ -f "$live" ] || { echo "no live store at $live: nothing to publish" >&2; exit 2; }
+  .venv/bin/python - "$live" "$copy" <<'PY' || exit 1
 import os, sqlite3, sys
 live, copy = sys.argv[1:]
-if os.path.exists(live):
-    src, dst = sqlite3.connect(live, timeout=60), sqlite3.connect(copy + ".tmp")
-    src.backup(dst)
-    dst.execute("PRAGMA journal_mode=DELETE")
-    dst.close(); src.close()
-    os.replace(copy + ".tmp", copy)
+src, dst = sqlite3.connect(live, timeout=60), sqlite3.connect(copy + ".tmp")
+src.backup(dst)
+dst.execute("PRAGMA journal_mode=DELETE")
+dst.close(); src.close()
+os.replace(copy + ".tmp", copy)
 PY
-}
-taskset -c "$first-$last" .venv/bin/orad sweep paper-cpu --workers "$cores" --store "$live" &
-sweep=$!
-trap 'kill $sweep 2>/dev/null; snapshot; exit' INT TERM
-while kill -0 $sweep 2>/dev/null; do
-  for _ in $(seq 60); do kill -0 $sweep 2>/dev/null || break; sleep 10; done
-  snapshot
-  echo "snapshot $(date -u +%FT%TZ): $copy"
-done
-wait $sweep; status=$?
-snapshot
-echo "sweep exited with status $status"
+  .venv/bin/orad report "$copy" --out "$folder" || exit 1
+  .venv/bin/python - "$copy" <<'PY'
+import sqlite3, sys
+db = sqlite3.connect(sys.argv[1])
+done, total = db.execute("SELECT SUM(status = 'done'), COUNT(*) FROM runs").fetchone()
+evals = db.execute("SELECT COUNT(*) FROM evals").fetchone()[0]
+print(f"for the README's status line: **{done} of {total} runs** done, with **{evals} evaluations**")
+PY
+  exit 0
+fi
+
+cores=${1:-1}
+case "$cores" in ''|*[!0-9]*) echo "usage: bash benchmarks/paper_cpu.sh [CORES | publish]" >&2; exit 2;; esac
+if [ ! -f "$live" ] && [ -f "$copy" ]; then cp "$copy" "$live"; echo "live store started from $copy"; fi
+last=$(( $(nproc) - 1 )); first=$(( last - cores + 1 ))
+exec taskset -c "$first-$last" .venv/bin/orad sweep paper-cpu --workers "$cores" --store "$live"

@@ -153,6 +153,28 @@ def test_runs_of_one_dataset_name_on_two_builds_are_not_pooled(tmp_path):
     assert not (tmp_path / "out" / "table1.md").exists()
 
 
+def test_a_new_report_replaces_the_old_one_and_leaves_other_files_alone(tmp_path):
+    """A store with clean scores and no learning curve has no robustness curve or learning-curve figure to
+    draw: the older report's figures of those names are removed, not left beside the new tables; a README in
+    the folder is kept and not named as written."""
+    jobs = [TrainJob("td3bc", "hopper-medium", "none", "", 0.0, s, 1000) for s in (0, 1)]
+    store = Store(tmp_path / "clean.sqlite")
+    store.add_jobs("clean", jobs)
+    while (job := store.claim()) is not None:
+        store.record_eval(job.key, "clean", 0.0, 2, 900.0, [30.0, 31.0], 0.5)
+        store.finish(job.key, 1.0, 1000.0, "nowhere", None)
+    store.close()
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("README.md", "robustness.png", "learning_curves.png"):
+        (out / name).write_text("from before")
+    done = run_cli("report", str(tmp_path / "clean.sqlite"), "--out", str(out), "--reps", "100")
+    assert done.returncode == 0, done.stderr
+    assert (out / "README.md").read_text() == "from before" and "README.md" not in done.stdout
+    assert not (out / "robustness.png").exists() and not (out / "learning_curves.png").exists()
+    assert (out / "table1.md").is_file() and "table1.md" in done.stdout
+
+
 def test_the_worst_case_column_is_each_runs_lowest_score_over_the_attacks(report):
     root, jobs, _ = report
     per_task = _summary(root)["per_task"]["TD3+BC"]["walker2d-expert"]
@@ -210,3 +232,21 @@ def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_pat
     assert "Table 1 is the IQM over walker2d-expert, walker2d-medium-expert, walker2d-medium-replay" in text
     assert "worst@0.05" in (tmp_path / "quick" / "table1.md").read_text()
     assert "twin sum, clean side trained" in (tmp_path / "quick" / "table1.md").read_text()
+
+
+def test_the_paper_cpu_readme_states_the_committed_stores_own_counts():
+    """docs/results/paper-cpu/README.md's count of finished runs and evaluations is the committed store's
+    (`make check-results` checks that the report beside it regenerates from that store)."""
+    import re
+    import sqlite3
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-cpu"
+    stated = re.search(r"\*\*(\d+) of (\d+) runs\*\* done, with \*\*(\d+) evaluations\*\*",
+                       (folder / "README.md").read_text())
+    assert stated, "the README's status line no longer states the counts"
+    with sqlite3.connect(f"file:{folder / 'results.sqlite'}?mode=ro", uri=True) as db:
+        done = db.execute("SELECT COUNT(*) FROM runs WHERE status = 'done'").fetchone()[0]
+        total = db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+        evals = db.execute("SELECT COUNT(*) FROM evals").fetchone()[0]
+    assert [int(g) for g in stated.groups()] == [done, total, evals]

@@ -442,10 +442,10 @@ def _sweep_status(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from orad.report import write_report
+    from orad.report import REPORT_FILES, write_report
 
     out = write_report(args.store, args.out, select=args.select, reps=args.reps)
-    written = sorted(p.name for p in out.iterdir() if p.suffix in (".md", ".tex", ".png", ".json"))
+    written = sorted(name for name in REPORT_FILES if (out / name).is_file())
     print(f"report written to {out}: {', '.join(written)}")
     return 0
 

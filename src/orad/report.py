@@ -44,13 +44,23 @@ from orad.report_data import (  # noqa: F401 (also re-exported: orad.report is w
     evaluation_name, method_name, protocol_caption, score_matrix)
 
 
+# Every file a report can write. A figure with nothing to show is not written, so these are removed first: a
+# folder never mixes a new report with a figure left from an older one.
+REPORT_FILES = ("summary.json", "paper_comparison.md", "claims.md", "table1.md", "table1.tex", "aggregate.md",
+                "per_task.md", "improvement.md", "training_cost.md", "aggregate.png", "robustness.png",
+                "profiles.png", "training_cost.png", "learning_curves.png")
+
+
 def write_report(store_path: str | Path, out: str | Path, select: str = "paper", reps: int = 2_000) -> Path:
-    """Write every table and figure of the module docstring into `out`; returns `out`."""
+    """Write every table and figure of the module docstring into `out` (replacing an older report there;
+    other files are left alone); returns `out`."""
     if not isinstance(reps, int) or reps < 100:
         raise ConfigError(f"--reps must be an integer >= 100 (got {reps!r})")
     data = collect(store_path, select)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    for name in REPORT_FILES:
+        (out / name).unlink(missing_ok=True)
     methods = list(data.cells)
     shared = [d for d in data.datasets if all(d in data.cells[m] for m in methods)]
     full = [m for m in methods if all(d in data.cells[m] for d in data.datasets)]
