@@ -73,6 +73,23 @@ def test_every_table_and_figure_is_written_and_the_report_names_them(report):
     assert "\\begin{tabular}" in (root / "paper" / "table1.tex").read_text()
 
 
+def test_summary_numbers_carry_12_significant_digits_so_the_file_is_the_same_on_any_cpu(report):
+    def floats(value):
+        if isinstance(value, float):
+            yield value
+        elif isinstance(value, dict):
+            for v in value.values():
+                yield from floats(v)
+        elif isinstance(value, list):
+            for v in value:
+                yield from floats(v)
+
+    numbers = list(floats(_summary(report[0])))
+    assert len(numbers) > 100
+    assert all(x == float(f"{x:.12g}") for x in numbers if x == x)
+    assert any(x != float(f"{x:.6g}") for x in numbers)  # cut at 12 digits, not fewer
+
+
 def test_table1_aggregates_every_method_over_the_datasets_all_share_at_the_paper_eps(report):
     root, jobs, _ = report
     summary = _summary(root)

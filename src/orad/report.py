@@ -115,7 +115,7 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
 
     summary["claims"] = report_claims.check(data, reps)
 
-    fileio.write_json(out / "summary.json", summary)
+    fileio.write_json(out / "summary.json", _significant(summary))
     (out / "paper_comparison.md").write_text(report_paper.render(summary["paper_comparison"], data))
     (out / "claims.md").write_text(report_claims.render(summary["claims"], data))
     (out / "table1.md").write_text(_table1(summary, data, markdown=True))
@@ -133,6 +133,19 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     report_figures.training_cost(summary, out / "training_cost.png", note)
     report_figures.learning_curves(data, out / "learning_curves.png", note)
     return out
+
+
+def _significant(value, digits: int = 12):
+    """`value` with every float cut to `digits` significant digits: the last bits of a mean or a bootstrap
+    bound can differ between CPUs, and summary.json must regenerate byte for byte from its store on any
+    machine (no number here is meaningful to more than a few digits)."""
+    if isinstance(value, float):
+        return float(f"{value:.{digits}g}")
+    if isinstance(value, dict):
+        return {k: _significant(v, digits) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_significant(v, digits) for v in value]
+    return value
 
 
 def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
