@@ -59,8 +59,6 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     data = collect(store_path, select)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for name in REPORT_FILES:
-        (out / name).unlink(missing_ok=True)
     methods = list(data.cells)
     shared = [d for d in data.datasets if all(d in data.cells[m] for m in methods)]
     full = [m for m in methods if all(d in data.cells[m] for d in data.datasets)]
@@ -115,6 +113,8 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
 
     summary["claims"] = report_claims.check(data, reps)
 
+    for name in REPORT_FILES:  # only now: a store that cannot be reported leaves the older report whole
+        (out / name).unlink(missing_ok=True)
     fileio.write_json(out / "summary.json", _significant(summary))
     (out / "paper_comparison.md").write_text(report_paper.render(summary["paper_comparison"], data))
     (out / "claims.md").write_text(report_claims.render(summary["claims"], data))
