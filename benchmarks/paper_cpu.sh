@@ -30,10 +30,11 @@ os.replace(copy + ".tmp", copy)
 PY
   .venv/bin/orad report "$copy" --out "$folder" || exit 1
   .venv/bin/python - "$copy" <<'PY'
-import sqlite3, sys
-db = sqlite3.connect(sys.argv[1])
-done, total = db.execute("SELECT SUM(status = 'done'), COUNT(*) FROM runs").fetchone()
-evals = db.execute("SELECT COUNT(*) FROM evals").fetchone()[0]
+import sys
+from orad.experiments.store import Store
+store = Store(sys.argv[1], read_only=True)
+counts, evals = store.counts(), len(store.evals())
+done, total = counts["done"], sum(counts.values())
 print(f"for the README's status line: **{done} of {total} runs** done, with **{evals} evaluations**")
 PY
   exit 0

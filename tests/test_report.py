@@ -255,15 +255,14 @@ def test_the_paper_cpu_readme_states_the_committed_stores_own_counts():
     """docs/results/paper-cpu/README.md's count of finished runs and evaluations is the committed store's
     (`make check-results` checks that the report beside it regenerates from that store)."""
     import re
-    import sqlite3
     from pathlib import Path
 
     folder = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-cpu"
     stated = re.search(r"\*\*(\d+) of (\d+) runs\*\* done, with \*\*(\d+) evaluations\*\*",
                        (folder / "README.md").read_text())
     assert stated, "the README's status line no longer states the counts"
-    with sqlite3.connect(f"file:{folder / 'results.sqlite'}?mode=ro", uri=True) as db:
-        done = db.execute("SELECT COUNT(*) FROM runs WHERE status = 'done'").fetchone()[0]
-        total = db.execute("SELECT COUNT(*) FROM runs").fetchone()[0]
-        evals = db.execute("SELECT COUNT(*) FROM evals").fetchone()[0]
+    store = Store(folder / "results.sqlite", read_only=True)
+    counts, evals = store.counts(), len(store.evals())
+    store.close()
+    done, total = counts["done"], sum(counts.values())
     assert [int(g) for g in stated.groups()] == [done, total, evals]
