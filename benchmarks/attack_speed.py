@@ -38,7 +38,7 @@ def main() -> None:
     orad.train(orad.TrainConfig(dataset="hopper-standin", steps=10_000, seeds=(0,)), run, progress=False,
                log=lambda _: None)
     policy = orad.load_policy(run)
-    config = RobustCriticConfig()
+    config = RobustCriticConfig(fit_steps=20_000)  # the size BENCHMARKS.md reports (the default 150k: ~10x as long)
 
     def examine_and_fit(policy):
         started = time.perf_counter()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from orad.errors import ConfigError
@@ -22,6 +24,8 @@ attacks = ["clean", "random", "critic"]
 eps = [0.05, 0.1]
 episodes = 3
 """
+
+ROBUST = SMALL.replace('"critic"]\neps', '"robust_critic"]\neps') + "[eval.robust_critic]\n"
 
 
 def test_a_spec_expands_to_the_full_grid_with_stable_ids():
@@ -76,11 +80,43 @@ def test_presets_load_with_the_papers_shape():
     (SMALL.replace("episodes = 3", "episodes = 3\nstep_size = 'big'"), "step_size must be a non-negative number"),
     (SMALL.replace("episodes = 3", "episodes = 3\ncurve_every = 1500"), "curve_every must be a multiple of 1000"),
     (SMALL.replace("episodes = 3", "episodes = 3\ncurve_episodes = 0"), "curve_episodes must be a positive"),
+    (SMALL + "[eval.robust_critic]\nfit_steps = 100\n", "[eval.robust_critic] is given but no attack"),
+    (ROBUST + "fit_step = 100\n", "[eval.robust_critic] has no setting 'fit_step'; valid: action_eps"),
+    (ROBUST + "fit_steps = 1.5\n", "[eval.robust_critic] fit_steps must be an integer"),
+    (ROBUST + "fit_steps = 0\n", "robust critic: fit_steps must be positive"),
+    (ROBUST + "next_action = 'sarsa'\n", "next_action must be buffer or policy"),
 ])
 def test_malformed_specs_are_refused_naming_the_key(text, message):
     with pytest.raises(ConfigError) as err:
         spec.parse(text, "exp.toml")
     assert message in str(err.value) and "exp.toml" in str(err.value)
+
+
+def test_an_eval_table_sets_q_rs_fit_and_names_it_in_the_protocol():
+    from orad.attacks import AUXILIARIES
+
+    q_r = AUXILIARIES["robust_critic"]
+    default, short = spec.parse(ROBUST.replace("[eval.robust_critic]\n", "")), spec.parse(ROBUST + "fit_steps = 20000\n")
+    assert default.evaluation.auxiliary_config(q_r).fit_steps == 150_000  # the authors' code's fit
+    assert short.evaluation.auxiliary_config(q_r).fit_steps == 20_000
+    protocols = [json.loads(s.evaluation.protocol("robust_critic", "td3bc")) for s in (default, short)]
+    assert protocols[0]["q_r"] != protocols[1]["q_r"]  # another fit: a store evaluates again
+    assert [p["q_r_fit"] for p in protocols] == ["150k TD steps on 10k transitions", "20k TD steps on 10k transitions"]
+    # the fit in words only describes the key: a stored protocol without it is the same protocol
+    without_words = json.dumps({k: v for k, v in protocols[1].items() if k != "q_r_fit"})
+    assert spec.canonical_protocol("robust_critic", without_words) == spec.canonical_protocol(
+        "robust_critic", json.dumps(protocols[1]))
+    # the other attacks' protocols do not depend on Q_R's settings
+    assert default.evaluation.protocol("critic") == short.evaluation.protocol("critic")
+
+
+def test_the_campaign_presets_fit_q_r_as_the_authors_code_and_quick_as_its_committed_store():
+    from orad.attacks import AUXILIARIES
+
+    q_r = AUXILIARIES["robust_critic"]
+    for name, steps in (("paper", 150_000), ("paper-cpu", 150_000), ("quick", 20_000)):
+        config = spec.load(name).evaluation.auxiliary_config(q_r)
+        assert (config.fit_steps, config.transitions) == (steps, 10_000), name
 
 
 def test_unknown_file_names_the_presets(tmp_path):

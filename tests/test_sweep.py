@@ -125,6 +125,37 @@ def test_a_local_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_
     assert "\\begin{tabular}" in (tmp_path / "report" / "table1.tex").read_text()
 
 
+def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_again(local_store, small_dataset_path,
+                                                                                      tmp_path):
+    import shutil
+
+    _, store = local_store
+    shutil.copytree(store.parent, tmp_path / "sweep")  # the store with its run directories, left as it was
+    store = tmp_path / "sweep" / "results.sqlite"
+    one_run = SPEC.format(dataset=small_dataset_path).replace('["none", "actor"]', '["none"]').replace(
+        "seeds = [0, 1]", "seeds = [0]").replace('"random"]', '"random", "robust_critic"]')
+
+    def sweep(fit_steps):
+        spec = tmp_path / f"fit{fit_steps}.toml"
+        spec.write_text(one_run + f"[eval.robust_critic]\ntransitions = 300\nepisodes = 2\nfit_steps = {fit_steps}\n")
+        done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "1", "--json", timeout=300)
+        assert done.returncode == 0 and "1 to evaluate again" in done.stderr, done.stderr
+        with sqlite3.connect(store) as db:
+            return {attack: (protocol, wall) for attack, protocol, wall in db.execute(
+                "SELECT attack, protocol, evals.wall_clock_s FROM evals JOIN runs ON runs.key = evals.run_key "
+                "WHERE runs.label LIKE 'td3bc/%/seed0'")}
+
+    first = sweep(50)
+    assert json.loads(first["robust_critic"][0])["q_r_fit"] == "50 TD steps on 300 transitions"
+    second = sweep(60)  # another fit: the robust critic attack again, with a Q_R of its own
+    assert json.loads(second["robust_critic"][0])["q_r_fit"] == "60 TD steps on 300 transitions"
+    assert {a: v for a, v in second.items() if a != "robust_critic"} == {
+        a: v for a, v in first.items() if a != "robust_critic"}  # clean and random: kept, not redone
+    (run_dir,) = [p for p in (tmp_path / "sweep" / "runs").iterdir() if (p / "robust_critic").is_dir()]
+    fits = sorted(json.loads(f.read_text())["config"]["fit_steps"] for f in (run_dir / "robust_critic").glob("*.json"))
+    assert fits == [50, 60]
+
+
 def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_for_bit(local_store, tmp_path):
     pytest.importorskip("ray")
     spec, local = local_store

@@ -91,11 +91,11 @@ def train_options(path: str | os.PathLike) -> dict[str, Any]:
     algo = data.get("algo", "td3bc")
     for key, value in data.items():
         if key == "defense":
-            options.update(_section(value, DefenseConfig, where, "defense", "defense_"))
+            options.update(section(value, DefenseConfig, where, "defense", "defense_"))
         elif key in ALGORITHMS:
             if key != algo:
                 raise ConfigError(f"{where}: [{key}] holds {key}'s hyperparameters, but algo is {algo!r}")
-            options.update(_section(value, ALGORITHMS[key].config_cls, where, key, f"algo.{key}."))
+            options.update(section(value, ALGORITHMS[key].config_cls, where, key, f"algo.{key}."))
         elif key in top:
             options[key] = _checked(value, types[key], where, key)
         elif key == "seed":
@@ -112,7 +112,9 @@ def train_options(path: str | os.PathLike) -> dict[str, Any]:
     return options
 
 
-def _section(value, cls: type, where: str, name: str, dest_prefix: str) -> dict[str, Any]:
+def section(value, cls: type, where: str, name: str, dest_prefix: str) -> dict[str, Any]:
+    """The table `[name]` of settings of the config dataclass `cls`, checked against its fields and their types,
+    as {dest_prefix + field: value}."""
     if not isinstance(value, dict):
         raise ConfigError(f"{where}: [{name}] must be a table of settings (got {value!r})")
     types = field_types(cls)

@@ -233,6 +233,7 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
         "step_size": sorted({str(p.get("step_size")) for p in attacked if "step_size" in p}),
         "actor_attack_divergence": {k: sorted(v) for k, v in divergences.items()},
         "robust_critic_q_r": sorted({settings["q_r"] for attack, settings in canonical if attack == "robust_critic"}),
+        "robust_critic_q_r_fit": dict(sorted({(p["q_r"], p["q_r_fit"]) for p in attacked if "q_r_fit" in p})),
         "lambdas": sorted({c["lam"] for c in configs if c["defense"] != "none"}),
         "lambda_selection": select,
         "datasets": {d: provenance(d) for d in datasets},
@@ -248,10 +249,10 @@ def protocol_caption(protocol: dict) -> str:
     lams = ", ".join(f"{x:g}" for x in protocol["lambdas"]) or "-"
     zoo = sorted({v.split(",")[0] for v in protocol["datasets"].values()})
     divergences = "; ".join(f"{k} {'/'.join(v)}" for k, v in protocol.get("actor_attack_divergence", {}).items())
-    q_r = protocol.get("robust_critic_q_r", [])
+    q_r, in_words = protocol.get("robust_critic_q_r", []), protocol.get("robust_critic_q_r_fit", {})
     q_r_text = ("" if not q_r else " Q_R of the robust critic attack: " + ", ".join(
         "fitted by orad <= 0.2 (its smoothness term was identically 0)" if k == LEGACY_PROTOCOL["robust_critic"]["q_r"]
-        else f"fit {k}" for k in q_r) + ".")
+        else f"fit {k} ({in_words[k]})" if k in in_words else f"fit {k}" for k in q_r) + ".")
     return (f"Protocol: training steps {steps} (the paper: 500k); {len(protocol['seeds'])} seed(s) "
             f"(the paper: 5); {'/'.join(str(e) for e in protocol['episodes'])} evaluation episodes per seed; "
             f"PGD {'/'.join(str(s) for s in protocol['pgd_steps']) or '-'} steps of "

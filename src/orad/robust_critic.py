@@ -50,7 +50,8 @@ class RobustCriticConfig:
     episodes: int = option(10, "parallel examination slots per seed, each at most one episode-length of steps "
                            "(an episode that ends early is followed by a new one in its slot)")
     exploration_noise: float = option(0.1, "std of Gaussian action noise while examining (authors' code)")
-    fit_steps: int = option(20_000, "TD steps fitting Q_R (authors' code: 150k)")
+    fit_steps: int = option(150_000, "TD steps fitting Q_R (the authors' code's 150k; the paper gives none; "
+                                     "~35 min on one CPU core, 20k: ~3.6 min)")
     batch_size: int = option(256, "mini-batch size of the fit")
     lr: float = option(3e-4, "Adam learning rate of the fit")
     discount: float = option(0.99, "discount factor")
@@ -76,10 +77,20 @@ class RobustCriticConfig:
             )
         return self
 
+    def summary(self) -> str:
+        """The fit in a few words, for the protocol a report states (the key alone is a hash)."""
+        return (f"{_count(self.fit_steps)} TD steps on {_count(self.transitions)} transitions"
+                + ("" if (self.critics, self.next_action, self.smoothing) == (2, "buffer", 1.0) else
+                   f", {self.critics} critic(s), next action from the {self.next_action}, smoothing {self.smoothing:g}"))
+
     def key(self) -> str:
         """The cache key: settings and FIT_VERSION (a Q_R fitted by other code is never reused)."""
         settings = {**asdict(self), "fit_version": FIT_VERSION}
         return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _count(n: int) -> str:
+    return f"{n / 1000:g}k" if n >= 1000 else str(n)
 
 
 def _q_net(config: RobustCriticConfig) -> CriticEnsemble:

@@ -69,7 +69,7 @@ class Auxiliary(NamedTuple):
     `fit(policy, run_dir, config, seed, log) -> (params with a leading seed axis, info)`; `model_fn(config)` is
     the pure function the attack calls as `AttackModel.robust_q`; `describe(info, seeds)` is the fit's record
     for `orad attack --json`; `protocol(config)` names the fit in the results store (another fit means
-    evaluating again). Its settings are the dataclass `settings()` returns (a function, so the module that
+    evaluating again) and `summary(config)` says it in words for a report's protocol line. Its settings are the dataclass `settings()` returns (a function, so the module that
     defines them is imported on use), given on the command line as --{flag_prefix}-FIELD."""
 
     name: str  # the key of its parameters in the attack's params
@@ -80,6 +80,7 @@ class Auxiliary(NamedTuple):
     model_fn: Callable[[Any], Callable]
     describe: Callable[[dict, tuple], dict]
     protocol: Callable[[Any], str]
+    summary: Callable[[Any], str]
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ def _settings():
 
 
 Q_R = Auxiliary(name="robust_critic", protocol_key="q_r", settings=_settings, flag_prefix="rc", fit=_fit, model_fn=_model_fn,
-                describe=_describe, protocol=lambda config: config.key())
+                describe=_describe, protocol=lambda config: config.key(), summary=lambda config: config.summary())
 
 ROBUST_CRITIC = Attack("robust_critic", "the critic attack against Q_R, fitted on the policy's own test rollouts "
                        "(cached in RUN_DIR)", lowest_q(lambda model: model.robust_q, "robust_critic"),

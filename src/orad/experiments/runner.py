@@ -81,7 +81,7 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
             continue
         needs = get_attack(attack).auxiliary if attack != "clean" else None
         if needs is not None and needs.name not in fitted:
-            aux_config = needs.settings()()
+            aux_config = settings.auxiliary_config(needs)
             fitted[needs.name] = (needs.model_fn(aux_config), needs.fit(policy, out, aux_config)[0])
         started = time.perf_counter()
         evaluation = evaluate(policy, episodes=settings.episodes, attack=attack,

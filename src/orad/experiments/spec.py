@@ -19,6 +19,8 @@
     step_size = "eps/steps"                # PGD step: a number, or eps / pgd_steps (the default; 0.01 at 0.05)
     curve_every = 1000                     # learning curve: a clean evaluation every N steps (0: none)
     curve_episodes = 5
+    [eval.robust_critic]                   # optional: Q_R's fit (orad.robust_critic.RobustCriticConfig;
+    fit_steps = 20000                      # default: the authors' 150k TD steps on the paper's 10k transitions)
 
 The grid is algos x datasets x (none + defenses x training attacks x lambdas) x seeds; an undefended run has
 no attack or lambda. Several grids are written as an array of tables, `[[train]]`, and their union is run
@@ -36,13 +38,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from orad.algos import ALGORITHMS, get_algorithm
-from orad.attacks import ATTACKS, REGISTRY
+from orad.attacks import ATTACKS, AUXILIARIES, REGISTRY
 from orad.defenses import CONVENTIONS, DEFAULT_ATTACK, DEFENSES, LEGACY_CONVENTIONS, TRAINING_ATTACKS
 from orad.errors import ConfigError
 
 TRAIN_KEYS = {"algos", "datasets", "defenses", "training_attacks", "lambdas", "seeds", "steps", *CONVENTIONS}
 SCALED_STEP = "eps/steps"  # the paper's 0.01 at eps 0.05 with 5 steps, scaled with the radius
-EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size", "curve_every", "curve_episodes"}
+EVAL_KEYS = {"attacks", "eps", "episodes", "pgd_steps", "step_size", "curve_every", "curve_episodes", *AUXILIARIES}
 
 
 @dataclass(frozen=True)
@@ -95,6 +97,11 @@ class TrainJob:
 LEGACY_PROTOCOL = {"actor": {"divergence": "squared_distance"}, "robust_critic": {"q_r": "v0.2-unsmoothed"}}
 
 
+# Protocol fields that only describe what another field already decides (the Q_R fit in words beside its key):
+# two protocols that differ only in these are the same protocol.
+DESCRIPTIVE = {f"{a.protocol_key}_fit" for a in AUXILIARIES.values()}
+
+
 def canonical_protocol(attack: str, protocol: str) -> str:
     """A stored protocol in today's terms (legacy fields filled in, keys sorted), for comparing two of them."""
     try:
@@ -103,6 +110,7 @@ def canonical_protocol(attack: str, protocol: str) -> str:
         return protocol
     if not isinstance(settings, dict):
         return protocol
+    settings = {k: v for k, v in settings.items() if k not in DESCRIPTIVE}
     return json.dumps({**LEGACY_PROTOCOL.get(attack, {}), **settings}, sort_keys=True)
 
 
@@ -128,12 +136,20 @@ class EvalSettings:
         if attack == "actor" and algo is not None:
             settings["divergence"] = get_algorithm(algo).actor_divergence
         needs = REGISTRY[attack].auxiliary
-        if needs is not None:  # the robust critic's Q_R: its settings and fit version
-            settings[needs.protocol_key] = needs.protocol(needs.settings()())
+        if needs is not None:  # the robust critic's Q_R: its settings and fit version, and the fit in words
+            config = self.auxiliary_config(needs)
+            settings[needs.protocol_key] = needs.protocol(config)
+            settings[f"{needs.protocol_key}_fit"] = needs.summary(config)
         return json.dumps(settings)
+
+    def auxiliary_config(self, needs):
+        """The settings of the auxiliary model `needs` (an attacks.common.Auxiliary) this spec fits: its
+        defaults, changed by the spec's [eval.<name>] table."""
+        return needs.settings()(**dict(dict(self.auxiliaries).get(needs.name, ())))
 
     curve_every: int = 0  # gradient steps between the clean evaluations of the learning curve (0: none)
     curve_episodes: int = 5
+    auxiliaries: tuple = ()  # ((auxiliary name, ((setting, value), ...)), ...): the [eval.<name>] tables
 
 
 @dataclass(frozen=True)
@@ -261,8 +277,29 @@ def parse(text: str, where: str = "<spec>") -> ExperimentSpec:
                             _positive_int({"pgd_steps": evaluation.get("pgd_steps", 5)}, "pgd_steps", where),
                             None if step_size == SCALED_STEP else float(step_size), curve_every,
                             _positive_int({"curve_episodes": evaluation.get("curve_episodes", 5)}, "curve_episodes",
-                                          where))
+                                          where), _auxiliaries(evaluation, eval_attacks, where))
     return ExperimentSpec(name, tuple(jobs), settings)
+
+
+def _auxiliaries(evaluation: dict, attacks: tuple[str, ...], where: str) -> tuple:
+    """The [eval.<auxiliary>] tables (e.g. [eval.robust_critic] fit_steps = 20000), checked against the settings
+    of that auxiliary model; a table for a model no evaluated attack needs is refused (it would change nothing)."""
+    from orad.config_file import section
+
+    used = {REGISTRY[a].auxiliary.name for a in attacks if a != "clean" and REGISTRY[a].auxiliary is not None}
+    out = []
+    for name, needs in sorted(AUXILIARIES.items()):
+        if name not in evaluation:
+            continue
+        if name not in used:
+            raise ConfigError(f"{where}: [eval.{name}] is given but no attack in [eval] attacks uses it")
+        values = section(evaluation[name], needs.settings(), where, f"eval.{name}", "")
+        try:
+            needs.settings()(**values).validate(max_episode_steps=10**9)  # the episode bound is checked per env
+        except ConfigError as err:
+            raise ConfigError(f"{where}: [eval.{name}]: {err}") from None
+        out.append((name, tuple(sorted(values.items()))))
+    return tuple(out)
 
 
 PRESETS = Path(__file__).resolve().parent / "presets"
