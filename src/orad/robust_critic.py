@@ -204,10 +204,9 @@ class FitResult(NamedTuple):
     smoothness: np.ndarray  # (S, chunks) the action-smoothness term max_a^ (Q_R(s,a^) - Q_R(s,a))^2
 
 
-def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10):
-    """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
-    squared TD error, the relative TD error and the smoothness term, each (S, chunks))."""
-    q = _q_all(config)
+def fit_inputs(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int):
+    """What the fit starts from: (state = (params, target params, Adam state), each with a leading seed axis;
+    the buffers as replay.Transition; SARSA's next action a' per transition)."""
     adam = optax.adam(config.lr)
     obs_dim, act_dim = buffers.obs.shape[-1], buffers.action.shape[-1]
 
@@ -216,9 +215,7 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
         return params, params, adam.init(params)
 
     n_seeds = len(policy.seeds)
-    keys = jax.random.split(jax.random.key(seed), n_seeds)
-    state = jax.vmap(init)(keys)
-    per_chunk = max(1, config.fit_steps // chunks)
+    state = jax.vmap(init)(jax.random.split(jax.random.key(seed), n_seeds))
 
     # The policy is fixed during the fit, so pi(s') is computed once per transition, not once per sampled batch
     # (for BCQ, 10 VAE decodes per state: most of the fit's time). Deterministic actors give the same numbers
@@ -233,7 +230,15 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
                               for s in range(n_seeds)])
     if config.next_action == "buffer":  # SARSA: what the examined policy did next, where the buffer has it
         next_actions = jnp.where(buffers.has_next_action[..., None] > 0, buffers.next_action, next_actions)
-    buffers = replay.Transition(buffers.obs, buffers.action, buffers.reward, buffers.next_obs, buffers.done)
+    transitions = replay.Transition(buffers.obs, buffers.action, buffers.reward, buffers.next_obs, buffers.done)
+    return state, transitions, next_actions
+
+
+def fit_chunk(config: RobustCriticConfig):
+    """The compiled fit: (state, transitions, next actions, step keys (S, steps)) -> (state, per seed the mean
+    squared TD error, relative TD error and smoothness term over those steps), every seed at once (vmapped)."""
+    q = _q_all(config)
+    adam = optax.adam(config.lr)
 
     @jax.jit
     def chunk(state, buffer, next_actions, step_keys):
@@ -263,15 +268,23 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
 
         return jax.vmap(one_seed)(state, buffer, next_actions, step_keys)
 
+    return chunk
+
+
+def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10):
+    """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
+    squared TD error, the relative TD error and the smoothness term, each (S, chunks))."""
+    state, transitions, next_actions = fit_inputs(policy, buffers, config, seed)
+    chunk = fit_chunk(config)
+    n_seeds, per_chunk = len(policy.seeds), max(1, config.fit_steps // chunks)
     per_chunk_metrics = []
     base = jax.random.key(seed + 1)
     for c in range(chunks):
         step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
-        state, metrics = chunk(state, buffers, next_actions, step_keys)
+        state, metrics = chunk(state, transitions, next_actions, step_keys)
         per_chunk_metrics.append([np.asarray(m) for m in metrics])
     td_errors, relative_errors, smoothness = (np.stack(m, axis=1) for m in zip(*per_chunk_metrics))
     return FitResult(state[0], td_errors, relative_errors, smoothness)
-
 
 
 def cache_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
