@@ -110,6 +110,31 @@ def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_
     assert json.loads(_main.out)["results"] == fitted
 
 
+def test_a_q_r_fit_killed_between_its_chunks_resumes_to_the_uninterrupted_fit(trained_run, tmp_path):
+    """The default fit of 150k TD steps takes ~35 min on one core: killed after its 4th of 10 chunks, the same
+    command resumes from the saved state, and the Q_R it caches is byte for byte the uninterrupted fit's."""
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    for run in (killed, whole):
+        subprocess.run(["cp", "-r", str(trained_run), str(run)], check=True)
+        subprocess.run(["rm", "-rf", str(run / "attacks"), str(run / "robust_critic")], check=True)
+
+    def robust(run):
+        return ("attack", str(run), "--attacks", "robust_critic", "--episodes", "1", "--rc-transitions", "400",
+                "--rc-episodes", "2", "--rc-fit-steps", "100", "--json")
+
+    _killed_at("robust_critic.after_chunk:4", *robust(killed))
+    assert [p.name.endswith(".partial.msgpack") for p in (killed / "robust_critic").iterdir()] == [True]
+    code, err = _main(robust(killed))
+    assert code == 0 and "resuming the fit from 40/100 TD steps" in err, err
+    assert "50/100 TD steps" in err and "30/100 TD steps" not in err  # only the chunks left were run
+    resumed = json.loads(_main.out)["results"]
+    assert _main(robust(whole))[0] == 0
+    assert json.loads(_main.out)["results"] == resumed
+    (cache,) = (killed / "robust_critic").glob("*.msgpack")  # the partial file is gone
+    assert cache.read_bytes() == (whole / "robust_critic" / cache.name).read_bytes()
+    assert cache.with_suffix(".json").read_text() == (whole / "robust_critic" / cache.with_suffix(".json").name).read_text()
+
+
 def test_a_diverging_run_stops_with_its_last_good_checkpoint_kept_then_resumes_from_it(
         small_dataset_path, tmp_path, monkeypatch):
     out = tmp_path / "run"

@@ -271,31 +271,57 @@ def fit_chunk(config: RobustCriticConfig):
     return chunk
 
 
-def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10):
+def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10,
+        resume=None, after_chunk=None):
     """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
-    squared TD error, the relative TD error and the smoothness term, each (S, chunks))."""
+    squared TD error, the relative TD error and the smoothness term, each (S, chunks)).
+
+    `after_chunk(done, state, metrics)` is called after each chunk (done: chunks finished; metrics: per chunk,
+    [td, relative, smoothness], each (S,)); `resume=(done, state, metrics)` continues from such a call, and the
+    result is bit for bit the uninterrupted fit's (each chunk's keys depend only on its index)."""
     state, transitions, next_actions = fit_inputs(policy, buffers, config, seed)
     chunk = fit_chunk(config)
     n_seeds, per_chunk = len(policy.seeds), max(1, config.fit_steps // chunks)
-    per_chunk_metrics = []
+    start, per_chunk_metrics = (0, []) if resume is None else (resume[0], list(resume[2]))
+    if resume is not None:
+        state = resume[1]
     base = jax.random.key(seed + 1)
-    for c in range(chunks):
+    for c in range(start, chunks):
         step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
         state, metrics = chunk(state, transitions, next_actions, step_keys)
         per_chunk_metrics.append([np.asarray(m) for m in metrics])
+        if after_chunk is not None:
+            after_chunk(c + 1, state, per_chunk_metrics)
     td_errors, relative_errors, smoothness = (np.stack(m, axis=1) for m in zip(*per_chunk_metrics))
     return FitResult(state[0], td_errors, relative_errors, smoothness)
+
+
+FIT_CHUNKS = 10  # a 150k fit saves its progress every 15k steps (~3.4 min on one core)
 
 
 def cache_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
     return Path(run_dir) / "robust_critic" / f"qr_{config.key()}_seed{seed}.msgpack"
 
 
+def partial_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
+    """A fit in progress: its state after the last finished chunk (removed once the cache is written)."""
+    return cache_file(run_dir, config, seed).with_suffix(".partial.msgpack")
+
+
+def _buffer_digest(buffers: Examination) -> str:
+    """Which examination a partial fit was made on: a resumed fit must see the same buffer."""
+    return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(buffers))).hexdigest()[:16]
+
+
 def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCriticConfig, seed: int = 0,
                          log=lambda _: None):
-    """Q_R parameters for every seed of `policy` (leading axis = seeds), fitted once and cached in `run_dir`."""
+    """Q_R parameters for every seed of `policy` (leading axis = seeds), fitted once and cached in `run_dir`.
+    A fit saves its progress after every chunk, so a fit that was killed resumes where it stopped."""
+    from orad import fileio
+    from orad.faults import kill_point
+
     config.validate(policy.env.max_episode_steps)
-    path = cache_file(run_dir, config, seed)
+    path, partial = cache_file(run_dir, config, seed), partial_file(run_dir, config, seed)
     obs_dim, act_dim = policy.env.obs_dim, policy.env.act_dim
     template = jax.vmap(lambda k: _q_net(config).init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"])(
         jax.random.split(jax.random.key(0), len(policy.seeds)))
@@ -307,16 +333,37 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
         f"{config.fit_steps} TD steps (cached in {path.parent})")
     buffers = collect(policy, config, seed)
-    result = fit(policy, buffers, config, seed)
+    digest = _buffer_digest(buffers)
+    per_chunk = max(1, config.fit_steps // FIT_CHUNKS)
+    resume = None
+    if partial.is_file():
+        try:
+            fresh = fit_inputs(policy, buffers, config, seed)[0]
+            state, meta = checkpoint.load(partial, fresh)
+            if meta.get("buffer") != digest or meta.get("chunks") != FIT_CHUNKS:
+                raise ValueError("it was made on another examination buffer")
+            metrics = [[np.asarray(m, np.float32) for m in chunk] for chunk in meta["metrics"]]
+            resume = (meta["done"], state, metrics)
+            log(f"robust critic: resuming the fit from {meta['done'] * per_chunk}/{config.fit_steps} TD steps")
+        except (RunDirError, ValueError, KeyError) as err:
+            log(f"warning: the fit in progress in {partial} cannot be resumed ({err}); fitting from the start")
+
+    def after_chunk(done, state, metrics):
+        if done < FIT_CHUNKS:  # the last chunk's state is the result, written below
+            checkpoint.save(partial, state, {"done": done, "chunks": FIT_CHUNKS, "buffer": digest,
+                                             "metrics": [[m.tolist() for m in chunk] for chunk in metrics]})
+            kill_point("robust_critic.after_chunk")
+        log(f"robust critic: {done * per_chunk}/{config.fit_steps} TD steps, relative TD error "
+            f"{float(np.mean(metrics[-1][1])):.3g}")
+
+    result = fit(policy, buffers, config, seed, chunks=FIT_CHUNKS, resume=resume, after_chunk=after_chunk)
     params = result.params
     info = {"config": asdict(config), "fit_version": FIT_VERSION, "seed": seed,
             "td_error_per_chunk": result.td_error.tolist(),
             "relative_td_error_per_chunk": result.relative_td_error.tolist(),
             "smoothness_per_chunk": result.smoothness.tolist()}
-    from orad import fileio
-    from orad.faults import kill_point
-
     fileio.write_json(path.with_suffix(".json"), info)
     kill_point("robust_critic.between_files")
     checkpoint.save(path, params, {"seed": seed})  # last: its presence means the cache is complete
+    partial.unlink(missing_ok=True)
     return params, info
