@@ -98,9 +98,7 @@ def main() -> None:
         f"The default fit runs at {default_rate:.1f} TD steps/s: {150_000 / default_rate / 60:.0f} min for the "
         f"authors' 150k steps, at {limit.share(default_rate, rows[0][2])} of this core's GEMM limit. Without the "
         f"inner PGD a step is {rows[1][1] / default_rate:.2f}x as fast, with one critic {rows[2][1] / default_rate:.2f}x: "
-        "those are the parts a cheaper fit would have to drop, and dropping them changes the attack. Left as "
-        "is: the TD and smoothness terms each back-propagate through Q_R(s, a) (one shared pass, measured A/B on one core: 76.3 -> 82.0 TD steps/s, +7.5%, "
-        "with other low bits in Q_R); not changed while the paper-cpu campaign runs, so its fits are one program.",
+        "those are the parts a cheaper fit would have to drop, and dropping them changes the attack.",
     ])
     write_section(ROOT / "docs" / "BENCHMARKS.md", "qr-fit-speed", "Robust critic: Q_R's fit against the core's limit",
                   body)
