@@ -268,10 +268,10 @@ def test_the_paper_cpu_readme_states_the_committed_stores_own_counts():
     assert [int(g) for g in stated.groups()] == [done, total, evals]
 
 
-def test_the_caption_names_each_q_r_fit_in_words_where_the_store_recorded_them():
+def test_the_caption_names_each_q_r_fit_by_key_and_in_words():
     """A robust-critic evaluation's protocol names its Q_R fit by key and, since 2026-12-16, in words; the caption
-    of every table says both (the committed paper-cpu store, re-evaluated with the authors' 150k TD steps), or the
-    key alone for a store made before (the quick store's 20k fit)."""
+    of every table says both (the committed paper-cpu store, re-evaluated with the authors' 150k TD steps). A store
+    made before is read by key where the key is orad's default fit (the quick store's 20k)."""
     from pathlib import Path
 
     from orad.report_data import collect, protocol_caption
@@ -280,4 +280,4 @@ def test_the_caption_names_each_q_r_fit_in_words_where_the_store_recorded_them()
     paper_cpu = protocol_caption(collect(results / "paper-cpu" / "results.sqlite").protocol)
     assert "Q_R of the robust critic attack: fit a19334afcd84 (150k TD steps on 10k transitions)." in paper_cpu
     quick = protocol_caption(collect(results / "quick" / "results.sqlite").protocol)
-    assert "Q_R of the robust critic attack: fit e8bcd19d929a." in quick
+    assert "Q_R of the robust critic attack: fit e8bcd19d929a (20k TD steps on 10k transitions)." in quick

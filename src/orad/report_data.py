@@ -233,12 +233,26 @@ def _protocol(configs: list[dict], evals: list[dict], datasets: list[str], selec
         "step_size": sorted({str(p.get("step_size")) for p in attacked if "step_size" in p}),
         "actor_attack_divergence": {k: sorted(v) for k, v in divergences.items()},
         "robust_critic_q_r": sorted({settings["q_r"] for attack, settings in canonical if attack == "robust_critic"}),
-        "robust_critic_q_r_fit": dict(sorted({(p["q_r"], p["q_r_fit"]) for p in attacked if "q_r_fit" in p})),
+        "robust_critic_q_r_fit": _q_r_fits_in_words(attacked),
         "lambdas": sorted({c["lam"] for c in configs if c["defense"] != "none"}),
         "lambda_selection": select,
         "datasets": {d: provenance(d) for d in datasets},
         "normalization": "D4RL reference scores (REF_MIN_SCORE / REF_MAX_SCORE of D4RL's v2 datasets)",
     }
+
+
+def _q_r_fits_in_words(attacked: list[dict]) -> dict[str, str]:
+    """{Q_R fit key: the fit in words} for the robust-critic evaluations among `attacked` (stored protocols). A
+    store made before protocols named the fit in words (before 2026-12-16) is read by key: a key equal to
+    orad's default fit at either length it has used (20k TD steps, then the authors' 150k) is that fit."""
+    from orad.attacks import AUXILIARIES
+
+    words = {p["q_r"]: p["q_r_fit"] for p in attacked if "q_r_fit" in p}
+    settings = AUXILIARIES["robust_critic"].settings()
+    for config in (settings(fit_steps=20_000), settings(fit_steps=150_000)):
+        if any(p.get("q_r") == config.key() for p in attacked):
+            words.setdefault(config.key(), config.summary())
+    return dict(sorted(words.items()))
 
 
 def protocol_caption(protocol: dict) -> str:
