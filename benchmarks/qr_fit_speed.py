@@ -37,7 +37,8 @@ def flops_per_step(config, state, transitions, next_actions) -> float:
 
     from orad.robust_critic import fit_chunk
 
-    one_step = jax.random.split(jax.random.key(1), 1).reshape(1, 1)
+    seeds = jax.tree.leaves(state)[0].shape[0]
+    one_step = jax.random.split(jax.random.key(1), seeds).reshape(seeds, 1)
 
     def counted(steps):
         chunk = fit_chunk(dataclasses.replace(config, action_steps=steps))
@@ -72,7 +73,8 @@ def main() -> None:
         state, transitions, next_actions = fit_inputs(policy, buffers, config, seed=0)
         chunk = fit_chunk(config)
         flops = flops_per_step(config, state, transitions, next_actions)
-        keys = jax.random.split(jax.random.key(2), STEPS).reshape(1, STEPS)
+        seeds = len(policy.seeds)  # every seed fits at once (vmapped): the rate is the step rate of all of them
+        keys = jax.random.split(jax.random.key(2), seeds * STEPS).reshape(seeds, STEPS)
         jax.block_until_ready(chunk(state, transitions, next_actions, keys))  # compile
         best = float("inf")
         for _ in range(2):
@@ -90,7 +92,7 @@ def main() -> None:
         table.append(f"| {name} | {rate:.1f} | {flops / 1e9:.3f} | {rate * flops / 1e9:.0f} | "
                      f"{limit.share(rate, flops)} | {150_000 / rate / 60:.1f} min |")
     body = "\n".join([
-        f"Command: `{' '.join(['taskset -c 0', '.venv/bin/python', 'benchmarks/qr_fit_speed.py'])}` with "
+        "Command: `taskset -c 0 .venv/bin/python benchmarks/qr_fit_speed.py` with "
         f"single-threaded XLA (one sweep worker's layout); {STEPS} TD steps per program, compile excluded, best "
         f"of 2. Machine: {cpu_name()}, {len(os.sched_getaffinity(0))} core(s) for this process; {date.today()}.",
         "", *table, "",

@@ -243,9 +243,12 @@ def test_robust_critic_is_fitted_once_then_read_from_the_cache(trained_run):
     config = RobustCriticConfig(transitions=400, episodes=2, fit_steps=100)
     messages = []
     first, info = robust_critic_params(policy, trained_run, config, log=messages.append)
-    assert len(messages) == 1 and cache_file(trained_run, config, 0).is_file()
+    assert messages[0].startswith("robust critic: examining") and cache_file(trained_run, config, 0).is_file()
+    assert messages[1:] == [m for m in messages[1:] if " TD steps, relative TD error " in m]  # its progress
+    assert messages[-1].startswith("robust critic: 100/100 TD steps")
+    fitted = len(messages)
     second, _ = robust_critic_params(policy, trained_run, config, log=messages.append)
-    assert len(messages) == 1  # no second examination or fit
+    assert len(messages) == fitted  # no second examination or fit
     for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     other = dataclasses.replace(config, smoothing=0.5)

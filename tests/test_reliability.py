@@ -101,10 +101,10 @@ def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_
     assert code == 0 and len(json.loads(_main.out)["results"]) == 2, err
 
     robust = ("attack", str(run), "--attacks", "robust_critic", "--episodes", "1", "--rc-transitions", "400",
-              "--rc-episodes", "2", "--rc-fit-steps", "100", "--json", "--quiet")
+              "--rc-episodes", "2", "--rc-fit-steps", "100", "--json")
     _killed_at("robust_critic.between_files", *robust)
-    code, err = _main(robust)  # the half-written cache is not taken for a fitted Q_R: fitted again
-    assert code == 0, err
+    code, err = _main(robust)  # the half-written cache is not taken for a fitted Q_R: its last chunk runs again
+    assert code == 0 and "resuming the fit from 90/100 TD steps" in err, err
     fitted = json.loads(_main.out)["results"]
     assert _main(robust)[0] == 0  # now read from the cache: the same numbers
     assert json.loads(_main.out)["results"] == fitted
@@ -123,7 +123,13 @@ def test_a_q_r_fit_killed_between_its_chunks_resumes_to_the_uninterrupted_fit(tr
                 "--rc-episodes", "2", "--rc-fit-steps", "100", "--json")
 
     _killed_at("robust_critic.after_chunk:4", *robust(killed))
-    assert [p.name.endswith(".partial.msgpack") for p in (killed / "robust_critic").iterdir()] == [True]
+    (partial,) = (killed / "robust_critic").iterdir()
+    assert partial.name.endswith(".partial.msgpack")
+    damaged = tmp_path / "damaged"  # the same state with one byte flipped: refused, and the fit starts again
+    subprocess.run(["cp", "-r", str(killed), str(damaged)], check=True)
+    flipped = bytearray((damaged / "robust_critic" / partial.name).read_bytes())
+    flipped[len(flipped) // 2] ^= 0xFF
+    (damaged / "robust_critic" / partial.name).write_bytes(bytes(flipped))
     code, err = _main(robust(killed))
     assert code == 0 and "resuming the fit from 40/100 TD steps" in err, err
     assert "50/100 TD steps" in err and "30/100 TD steps" not in err  # only the chunks left were run
@@ -133,6 +139,10 @@ def test_a_q_r_fit_killed_between_its_chunks_resumes_to_the_uninterrupted_fit(tr
     (cache,) = (killed / "robust_critic").glob("*.msgpack")  # the partial file is gone
     assert cache.read_bytes() == (whole / "robust_critic" / cache.name).read_bytes()
     assert cache.with_suffix(".json").read_text() == (whole / "robust_critic" / cache.with_suffix(".json").name).read_text()
+    code, err = _main(robust(damaged))
+    assert code == 0 and "cannot be resumed" in err and "fitting from the start" in err and "10/100 TD steps" in err, err
+    assert json.loads(_main.out)["results"] == resumed
+    assert (damaged / "robust_critic" / cache.name).read_bytes() == cache.read_bytes()
 
 
 def test_a_diverging_run_stops_with_its_last_good_checkpoint_kept_then_resumes_from_it(

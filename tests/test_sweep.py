@@ -146,14 +146,14 @@ def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_aga
                 "WHERE runs.label LIKE 'td3bc/%/seed0'")}
 
     first = sweep(50)
-    assert json.loads(first["robust_critic"][0])["q_r_fit"] == "50 TD steps on 300 transitions"
+    assert json.loads(first["robust_critic"][0])["q_r_fit"] == "50 TD steps on 300 transitions, episodes 2"
     second = sweep(60)  # another fit: the robust critic attack again, with a Q_R of its own
-    assert json.loads(second["robust_critic"][0])["q_r_fit"] == "60 TD steps on 300 transitions"
+    assert json.loads(second["robust_critic"][0])["q_r_fit"] == "60 TD steps on 300 transitions, episodes 2"
     assert {a: v for a, v in second.items() if a != "robust_critic"} == {
         a: v for a, v in first.items() if a != "robust_critic"}  # clean and random: kept, not redone
     (run_dir,) = [p for p in (tmp_path / "sweep" / "runs").iterdir() if (p / "robust_critic").is_dir()]
     fits = sorted(json.loads(f.read_text())["config"]["fit_steps"] for f in (run_dir / "robust_critic").glob("*.json"))
-    assert fits == [50, 60]
+    assert fits == [50, 60] and not list((run_dir / "robust_critic").glob("*.partial.msgpack"))
 
 
 def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_for_bit(local_store, tmp_path):
@@ -215,3 +215,15 @@ def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
     bad.write_text('[train]\nalgos = ["td3bc"]\n[eval]\n')
     done = run_cli("sweep", str(bad), "--store", str(tmp_path / "s.sqlite"))
     assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_q_r_budget_the_episodes_cannot_hold_is_refused_before_anything_trains(tmp_path):
+    """The authors' 100k examination transitions with orad's 10 examination episodes of at most 1000 steps:
+    refused when the sweep starts (not after every run's training), and the store is left without jobs."""
+    spec = tmp_path / "budget.toml"
+    spec.write_text(SPEC.format(dataset="hopper-medium-replay").replace('"random"]', '"random", "robust_critic"]')
+                    + "[eval.robust_critic]\ntransitions = 100000\n")
+    done = run_cli("sweep", str(spec), "--store", str(tmp_path / "s.sqlite"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert "[eval.robust_critic] on hopper-medium-replay: robust critic: a buffer of 100000 transitions" in done.stderr
+    assert "raise episodes (--rc-episodes)" in done.stderr and not (tmp_path / "s.sqlite").exists()

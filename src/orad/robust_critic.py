@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -42,6 +42,10 @@ from orad.policy import Policy
 # action ball; twin critics and the buffer's next action became settings). Part of the cache key and of the
 # evaluation protocol stored with robust-critic results.
 FIT_VERSION = 2
+# A fit runs in this many compiled chunks, saving its state after each (a killed fit resumes). Each chunk's PRNG
+# keys come from its index, so the number of chunks is part of what a fit computes: changing it changes every
+# fit, so bump FIT_VERSION with it.
+FIT_CHUNKS = 10
 
 
 @dataclass(frozen=True)
@@ -70,18 +74,23 @@ class RobustCriticConfig:
         for name in ("transitions", "episodes", "fit_steps", "batch_size", "critics"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"robust critic: {name} must be positive (got {getattr(self, name)})")
+        if self.fit_steps % FIT_CHUNKS:
+            raise ConfigError(f"robust critic: fit_steps must be a multiple of {FIT_CHUNKS} (the fit runs in "
+                              f"{FIT_CHUNKS} chunks; got {self.fit_steps})")
         if self.transitions > self.episodes * max_episode_steps:
             raise ConfigError(
                 f"robust critic: a buffer of {self.transitions} transitions is more than {self.episodes} examination "
-                f"episodes of at most {max_episode_steps} steps allow; raise --rc-episodes or lower --rc-transitions"
+                f"episodes of at most {max_episode_steps} steps allow; raise episodes (--rc-episodes) or lower "
+                f"transitions (--rc-transitions)"
             )
         return self
 
     def summary(self) -> str:
-        """The fit in a few words, for the protocol a report states (the key alone is a hash)."""
-        return (f"{_count(self.fit_steps)} TD steps on {_count(self.transitions)} transitions"
-                + ("" if (self.critics, self.next_action, self.smoothing) == (2, "buffer", 1.0) else
-                   f", {self.critics} critic(s), next action from the {self.next_action}, smoothing {self.smoothing:g}"))
+        """The fit in a few words, for the protocol a report states (the key alone is a hash): its length, its
+        buffer, and every other setting that differs from orad's default."""
+        others = [f"{f.name} {getattr(self, f.name)}" for f in fields(self)
+                  if f.name not in ("fit_steps", "transitions") and getattr(self, f.name) != f.default]
+        return ", ".join([f"{_count(self.fit_steps)} TD steps on {_count(self.transitions)} transitions", *others])
 
     def key(self) -> str:
         """The cache key: settings and FIT_VERSION (a Q_R fitted by other code is never reused)."""
@@ -90,7 +99,7 @@ class RobustCriticConfig:
 
 
 def _count(n: int) -> str:
-    return f"{n / 1000:g}k" if n >= 1000 else str(n)
+    return f"{n // 1000}k" if n >= 1000 and n % 1000 == 0 else str(n)
 
 
 def _q_net(config: RobustCriticConfig) -> CriticEnsemble:
@@ -271,7 +280,7 @@ def fit_chunk(config: RobustCriticConfig):
     return chunk
 
 
-def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = 10,
+def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = FIT_CHUNKS,
         resume=None, after_chunk=None):
     """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
     squared TD error, the relative TD error and the smoothness term, each (S, chunks)).
@@ -282,9 +291,9 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
     state, transitions, next_actions = fit_inputs(policy, buffers, config, seed)
     chunk = fit_chunk(config)
     n_seeds, per_chunk = len(policy.seeds), max(1, config.fit_steps // chunks)
-    start, per_chunk_metrics = (0, []) if resume is None else (resume[0], list(resume[2]))
+    start, per_chunk_metrics = 0, []
     if resume is not None:
-        state = resume[1]
+        start, state, per_chunk_metrics = resume[0], resume[1], list(resume[2])
     base = jax.random.key(seed + 1)
     for c in range(start, chunks):
         step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
@@ -294,9 +303,6 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
             after_chunk(c + 1, state, per_chunk_metrics)
     td_errors, relative_errors, smoothness = (np.stack(m, axis=1) for m in zip(*per_chunk_metrics))
     return FitResult(state[0], td_errors, relative_errors, smoothness)
-
-
-FIT_CHUNKS = 10  # a 150k fit saves its progress every 15k steps (~3.4 min on one core)
 
 
 def cache_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
@@ -327,7 +333,9 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
         jax.random.split(jax.random.key(0), len(policy.seeds)))
     if path.is_file() and path.with_suffix(".json").is_file():  # the parameters are written last
         try:
-            return checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
+            params, info = checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
+            partial.unlink(missing_ok=True)  # left when a fit was killed just after writing its cache
+            return params, info
         except (RunDirError, ValueError) as err:  # a damaged cache: fitted again (deterministic), never used
             log(f"warning: {err}; fitting Q_R again")
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
@@ -340,12 +348,15 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
         try:
             fresh = fit_inputs(policy, buffers, config, seed)[0]
             state, meta = checkpoint.load(partial, fresh)
-            if meta.get("buffer") != digest or meta.get("chunks") != FIT_CHUNKS:
+            if meta.get("buffer") != digest:
                 raise ValueError("it was made on another examination buffer")
-            metrics = [[np.asarray(m, np.float32) for m in chunk] for chunk in meta["metrics"]]
-            resume = (meta["done"], state, metrics)
-            log(f"robust critic: resuming the fit from {meta['done'] * per_chunk}/{config.fit_steps} TD steps")
-        except (RunDirError, ValueError, KeyError) as err:
+            done, metrics = meta.get("done"), meta.get("metrics")
+            if meta.get("chunks") != FIT_CHUNKS or not (isinstance(done, int) and 0 < done < FIT_CHUNKS
+                                                        and isinstance(metrics, list) and len(metrics) == done):
+                raise ValueError("its record of the chunks done does not fit this fit")
+            resume = (done, state, [[np.asarray(m, np.float32) for m in chunk] for chunk in metrics])
+            log(f"robust critic: resuming the fit from {done * per_chunk}/{config.fit_steps} TD steps")
+        except (RunDirError, ValueError, KeyError, TypeError, OSError) as err:
             log(f"warning: the fit in progress in {partial} cannot be resumed ({err}); fitting from the start")
 
     def after_chunk(done, state, metrics):

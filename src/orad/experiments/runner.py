@@ -116,6 +116,27 @@ def _zoo_record(dataset: str) -> dict:
     return {"zoo_version": zoo.env_version(env), "zoo_digest": zoo.env_digest(env)}
 
 
+def check_auxiliaries(spec: ExperimentSpec) -> None:
+    """Refuse, before anything trains, auxiliary settings (the spec's [eval.robust_critic]) that a dataset's
+    environment cannot satisfy, e.g. an examination budget longer than its episodes allow: found only at
+    evaluation time, it would fail every run after its training. Datasets given as paths are checked when run."""
+    from orad.attacks import get_attack
+    from orad.data import builder
+    from orad.envs import ENVS
+    from orad.errors import ConfigError
+
+    needs = {get_attack(a).auxiliary for a in spec.evaluation.attacks if a != "clean"} - {None}
+    for dataset in dict.fromkeys(j.dataset for j in spec.jobs):
+        if dataset not in builder.NAMES:
+            continue
+        env = ENVS[builder.parse_name(dataset)[0]]
+        for auxiliary in needs:
+            try:
+                spec.evaluation.auxiliary_config(auxiliary).validate(env.max_episode_steps)
+            except ConfigError as err:
+                raise ConfigError(f"spec {spec.name}, [eval.{auxiliary.name}] on {dataset}: {err}") from None
+
+
 def check_same_zoo(store: Store, datasets: set[str]) -> None:
     """Refuse to add to a store whose runs on a named dataset were trained on another build of it (an earlier
     zoo entry): their numbers would be pooled with the new runs' under one name."""
@@ -261,6 +282,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         raise ConfigError(f"unknown backend {backend!r}; valid: local, ray")
     if not isinstance(vmap, int) or isinstance(vmap, bool) or vmap < 1:
         raise ConfigError(f"--vmap must be a positive integer (got {vmap!r})")
+    check_auxiliaries(spec)
     from orad.data.registry import BUILDERS, ensure_built
 
     store_path = Path(store_path)

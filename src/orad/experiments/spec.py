@@ -142,14 +142,15 @@ class EvalSettings:
             settings[f"{needs.protocol_key}_fit"] = needs.summary(config)
         return json.dumps(settings)
 
-    def auxiliary_config(self, needs):
-        """The settings of the auxiliary model `needs` (an attacks.common.Auxiliary) this spec fits: its
-        defaults, changed by the spec's [eval.<name>] table."""
-        return needs.settings()(**dict(dict(self.auxiliaries).get(needs.name, ())))
-
     curve_every: int = 0  # gradient steps between the clean evaluations of the learning curve (0: none)
     curve_episodes: int = 5
     auxiliaries: tuple = ()  # ((auxiliary name, ((setting, value), ...)), ...): the [eval.<name>] tables
+
+    def auxiliary_config(self, needs):
+        """The settings of the auxiliary model `needs` (an attacks.common.Auxiliary) this spec fits: its
+        defaults, changed by the spec's [eval.<name>] table."""
+        changes = dict(self.auxiliaries).get(needs.name, ())  # ((setting, value), ...)
+        return needs.settings()(**dict(changes))
 
 
 @dataclass(frozen=True)
