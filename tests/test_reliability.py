@@ -7,6 +7,7 @@ Counts of every case here are in docs/RELIABILITY.md.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -28,8 +29,10 @@ from hypothesis import strategies as st
 import orad
 from conftest import ROOT, run_cli
 from orad import cli
+from orad.attacks import AUXILIARIES
 from orad.errors import OradError
 from orad.experiments import spec as spec_module
+from orad.robust_critic import RobustCriticConfig
 from orad.rundir import RunDir
 
 KILLED = -signal.SIGKILL
@@ -217,6 +220,8 @@ def _toml_value(value) -> str:
         return json.dumps(value)
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):  # an inline table, e.g. [eval]'s robust_critic = {fit_steps = 100}
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
     return str(value)
 
 
@@ -227,12 +232,14 @@ def _toml(train: dict, evaluation: dict) -> str:
 
 VALID_TRAIN = {"algos": ["td3bc"], "datasets": ["hopper-medium"], "defenses": ["none", "actor"],
                "training_attacks": ["default"], "lambdas": [1.0], "seeds": [0], "steps": 100}
-VALID_EVAL = {"attacks": ["clean", "random"], "eps": [0.05], "episodes": 1}
+VALID_EVAL = {"attacks": ["clean", "random", "robust_critic"], "eps": [0.05], "episodes": 1}
+Q_R_KEYS = [f.name for f in dataclasses.fields(RobustCriticConfig)] + ["fit_step"]
+EVAL_VALUES = st.one_of(VALUES, st.dictionaries(st.sampled_from(Q_R_KEYS), VALUES, max_size=4))
 
 
 @settings(max_examples=300, deadline=None)
 @given(train=st.dictionaries(st.sampled_from(TRAIN_KEYS), VALUES, max_size=8),
-       evaluation=st.dictionaries(st.sampled_from(EVAL_KEYS), VALUES, max_size=6),
+       evaluation=st.dictionaries(st.sampled_from(EVAL_KEYS), EVAL_VALUES, max_size=6),
        base=st.booleans())
 def test_fuzzed_specs_parse_or_fail_with_one_clear_error(train, evaluation, base):
     if base:  # mutate a valid spec, so that deep checks are reached, not only the first key
@@ -246,6 +253,8 @@ def test_fuzzed_specs_parse_or_fail_with_one_clear_error(train, evaluation, base
         assert job.steps > 0 and job.steps % 2 == 0 and job.seed >= 0 and job.lam >= 0 and math.isfinite(job.lam)
     assert parsed.evaluation.episodes > 0
     assert all(math.isfinite(e) and e >= 0 for _, e in parsed.evaluations)
+    q_r = parsed.evaluation.auxiliary_config(AUXILIARIES["robust_critic"])  # Q_R's settings: sound too
+    assert q_r.fit_steps > 0 and q_r.fit_steps % 10 == 0 and math.isfinite(q_r.lr) and q_r.lr > 0
 
 
 @settings(max_examples=100, deadline=None)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -74,6 +75,18 @@ class RobustCriticConfig:
         for name in ("transitions", "episodes", "fit_steps", "batch_size", "critics"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"robust critic: {name} must be positive (got {getattr(self, name)})")
+        if self.action_steps < 0 or not self.hidden or min(self.hidden) <= 0:
+            raise ConfigError(f"robust critic: action_steps must be >= 0 and hidden widths positive (got "
+                              f"{self.action_steps}, {self.hidden})")
+        bounds = {"lr": (0.0, False), "tau": (0.0, False), "smoothing": (0.0, True), "action_eps": (0.0, True),
+                  "exploration_noise": (0.0, True), "discount": (0.0, True)}  # name: (lower bound, bound allowed)
+        for name, (lower, allowed) in bounds.items():
+            value = getattr(self, name)
+            if not (math.isfinite(value) and (value >= lower if allowed else value > lower)):
+                raise ConfigError(f"robust critic: {name} must be a finite number {'>=' if allowed else '>'} "
+                                  f"{lower:g} (got {value})")
+        if self.discount > 1 or self.tau > 1:
+            raise ConfigError(f"robust critic: discount and tau must be at most 1 (got {self.discount}, {self.tau})")
         if self.fit_steps % FIT_CHUNKS:
             raise ConfigError(f"robust critic: fit_steps must be a multiple of {FIT_CHUNKS} (the fit runs in "
                               f"{FIT_CHUNKS} chunks; got {self.fit_steps})")
