@@ -155,6 +155,15 @@ def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_aga
     fits = sorted(json.loads(f.read_text())["config"]["fit_steps"] for f in (run_dir / "robust_critic").glob("*.json"))
     assert fits == [50, 60] and not list((run_dir / "robust_critic").glob("*.partial.msgpack"))
 
+    # `--status` tells reopened runs (trained, only evaluations left) from runs still to train
+    from orad.experiments.store import Store
+
+    with sqlite3.connect(store) as db:
+        keys = [k for (k,) in db.execute("SELECT key FROM runs")]
+    assert Store(store).reopen_incomplete(keys, [("robust_critic", 0.05, '{"q_r": "another fit"}')]) == len(keys)
+    status = run_cli("sweep", "--status", "--store", str(store), "--json")
+    assert json.loads(status.stdout)["to_evaluate_again"] == len(keys) == json.loads(status.stdout)["pending"]
+
 
 def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_for_bit(local_store, tmp_path):
     pytest.importorskip("ray")

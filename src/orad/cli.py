@@ -429,13 +429,17 @@ def _sweep_status(args) -> int:
     finally:
         store.close()
     failed = [r for r in runs if r["status"] == "failed"]
-    summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals,
+    # a finished run reopened because the spec asks for evaluations it lacks: trained, only evaluations to make
+    again = sum(r["status"] in ("pending", "running") and r["finished"] is not None for r in runs)
+    summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals, "to_evaluate_again": again,
                "failed_runs": [{"label": r["label"], "error": (r["error"] or "").splitlines()[-1:]} for r in failed]}
     if args.json:
         _print_json(summary)
     else:
         print(f"{store_path}: {counts['done']}/{len(runs)} runs done, {counts['running']} running, "
-              f"{counts['pending']} pending, {counts['failed']} failed; {evals} evaluations stored")
+              f"{counts['pending']} pending, {counts['failed']} failed"
+              + (f" ({again} of the runs not done are trained, with only evaluations left)" if again else "")
+              + f"; {evals} evaluations stored")
         for r in failed:
             print(f"  failed: {r['label']}: {(r['error'] or '').strip().splitlines()[-1:] or ''}")
     return 0
