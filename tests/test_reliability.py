@@ -92,7 +92,7 @@ def test_training_killed_while_writing_its_run_json_starts_again_when_run_again(
     assert (out / "policy.msgpack").is_file() and not list(out.glob(".*.tmp-*"))
 
 
-def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_run_again(trained_run, tmp_path):
+def test_an_attack_killed_mid_episode_completes_when_run_again(trained_run, tmp_path):
     run = tmp_path / "run"
     subprocess.run(["cp", "-r", str(trained_run), str(run)], check=True)
     for made_by_other_tests in ("attacks", "robust_critic"):  # reports and Q_R caches of test_attacks
@@ -103,19 +103,12 @@ def test_an_attack_killed_mid_episode_or_between_its_cache_files_completes_when_
     code, err = _main(attack)
     assert code == 0 and len(json.loads(_main.out)["results"]) == 2, err
 
-    robust = ("attack", str(run), "--attacks", "robust_critic", "--episodes", "1", "--rc-transitions", "400",
-              "--rc-episodes", "2", "--rc-fit-steps", "100", "--json")
-    _killed_at("robust_critic.between_files", *robust)
-    code, err = _main(robust)  # the half-written cache is not taken for a fitted Q_R: its last chunk runs again
-    assert code == 0 and "resuming the fit from 90/100 TD steps" in err, err
-    fitted = json.loads(_main.out)["results"]
-    assert _main(robust)[0] == 0  # now read from the cache: the same numbers
-    assert json.loads(_main.out)["results"] == fitted
 
-
-def test_a_q_r_fit_killed_between_its_chunks_resumes_to_the_uninterrupted_fit(trained_run, tmp_path):
+def test_a_q_r_fit_killed_between_its_chunks_or_its_cache_files_resumes_to_the_uninterrupted_fit(trained_run, tmp_path):
     """The default fit of 150k TD steps takes ~35 min on one core: killed after its 4th of 10 chunks, the same
-    command resumes from the saved state, and the Q_R it caches is byte for byte the uninterrupted fit's."""
+    command resumes from the saved state; killed again between its two cache files, the half-written cache is
+    not taken for a fitted Q_R and only the last chunk runs again. The Q_R it caches is byte for byte the
+    uninterrupted fit's, and a second call reads it from the cache."""
     killed, whole = tmp_path / "killed", tmp_path / "whole"
     for run in (killed, whole):
         subprocess.run(["cp", "-r", str(trained_run), str(run)], check=True)
@@ -133,10 +126,13 @@ def test_a_q_r_fit_killed_between_its_chunks_resumes_to_the_uninterrupted_fit(tr
     flipped = bytearray((damaged / "robust_critic" / partial.name).read_bytes())
     flipped[len(flipped) // 2] ^= 0xFF
     (damaged / "robust_critic" / partial.name).write_bytes(bytes(flipped))
+    again = _killed_at("robust_critic.between_files", *robust(killed))
+    assert "resuming the fit from 40/100 TD steps" in again.stderr, again.stderr
+    assert "50/100 TD steps" in again.stderr and "30/100 TD steps" not in again.stderr  # only the chunks left
     code, err = _main(robust(killed))
-    assert code == 0 and "resuming the fit from 40/100 TD steps" in err, err
-    assert "50/100 TD steps" in err and "30/100 TD steps" not in err  # only the chunks left were run
+    assert code == 0 and "resuming the fit from 90/100 TD steps" in err, err
     resumed = json.loads(_main.out)["results"]
+    assert _main(robust(killed))[0] == 0 and json.loads(_main.out)["results"] == resumed  # from the cache
     assert _main(robust(whole))[0] == 0
     assert json.loads(_main.out)["results"] == resumed
     (cache,) = (killed / "robust_critic").glob("*.msgpack")  # the partial file is gone
