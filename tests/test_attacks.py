@@ -206,7 +206,7 @@ def test_attack_cli_table_json_and_bad_input(trained_run, capsys):
         (["--attacks", "critic,fgsm"], "unknown attack(s) fgsm; valid: clean, random"),
         (["--eps", "-0.1"], "--eps must be a non-negative number (got -0.1)"),
         (["--steps", "-2"], "--steps must be a non-negative integer (got -2)"),
-        (["--attacks", "robust_critic", "--rc-transitions", "99999999"], "raise --rc-episodes"),
+        (["--attacks", "robust_critic", "--rc-transitions", "99999999"], "raise episodes (--rc-episodes)"),
         (["--env", "walker2d"], "is a Hopper-v5 run, not Walker2d-v5"),
     ]
     for extra, message in bad:
