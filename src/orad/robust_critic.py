@@ -226,18 +226,22 @@ class FitResult(NamedTuple):
     smoothness: np.ndarray  # (S, chunks) the action-smoothness term max_a^ (Q_R(s,a^) - Q_R(s,a))^2
 
 
-def fit_inputs(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int):
-    """What the fit starts from: (state = (params, target params, Adam state), each with a leading seed axis;
-    the buffers as replay.Transition; SARSA's next action a' per transition)."""
+def initial_state(config: RobustCriticConfig, obs_dim: int, act_dim: int, n_seeds: int, seed: int):
+    """(params, target params, Adam state) of a fresh fit, each with a leading seed axis."""
     adam = optax.adam(config.lr)
-    obs_dim, act_dim = buffers.obs.shape[-1], buffers.action.shape[-1]
 
     def init(key):
         params = _q_net(config).init(key, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"]
         return params, params, adam.init(params)
 
+    return jax.vmap(init)(jax.random.split(jax.random.key(seed), n_seeds))
+
+
+def fit_inputs(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int):
+    """What the fit starts from: (state = (params, target params, Adam state), each with a leading seed axis;
+    the buffers as replay.Transition; SARSA's next action a' per transition)."""
     n_seeds = len(policy.seeds)
-    state = jax.vmap(init)(jax.random.split(jax.random.key(seed), n_seeds))
+    state = initial_state(config, buffers.obs.shape[-1], buffers.action.shape[-1], n_seeds, seed)
 
     # The policy is fixed during the fit, so pi(s') is computed once per transition, not once per sampled batch
     # (for BCQ, 10 VAE decodes per state: most of the fit's time). Deterministic actors give the same numbers
@@ -342,8 +346,8 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     config.validate(policy.env.max_episode_steps)
     path, partial = cache_file(run_dir, config, seed), partial_file(run_dir, config, seed)
     obs_dim, act_dim = policy.env.obs_dim, policy.env.act_dim
-    template = jax.vmap(lambda k: _q_net(config).init(k, jnp.zeros((1, obs_dim)), jnp.zeros((1, act_dim)))["params"])(
-        jax.random.split(jax.random.key(0), len(policy.seeds)))
+    fresh = initial_state(config, obs_dim, act_dim, len(policy.seeds), seed)  # the template of what is loaded
+    template = fresh[0]
     if path.is_file() and path.with_suffix(".json").is_file():  # the parameters are written last
         try:
             params, info = checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
@@ -359,7 +363,6 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     resume = None
     if partial.is_file():
         try:
-            fresh = fit_inputs(policy, buffers, config, seed)[0]
             state, meta = checkpoint.load(partial, fresh)
             if meta.get("buffer") != digest:
                 raise ValueError("it was made on another examination buffer")
