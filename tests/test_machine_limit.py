@@ -47,17 +47,20 @@ def test_the_limit_bounds_a_product_of_known_flops_measured_as_a_row():
             best = min(best, time.perf_counter() - started)
         return reps / best
 
-    # Row and XLA probe of the same size, interleaved: the other cores' load (a test run beside this one) moves
-    # both alike. The row is the probe's own program, so it must come out at ~100% of that probe's rate: a FLOP
-    # count off by 2x (multiply-adds for FLOPs, say) or a rate in the wrong unit lands near 50% or 200%.
+    # Row and XLA probe of the same size, taken in pairs: the other cores' load (a test run beside this one) moves
+    # both members of a pair alike, but not the pairs alike (a probe that finds the other core idle for a moment
+    # can read 2x its neighbours). So each row is set against its own pair's probe, and the median pair is read.
+    # The row is the probe's own program, so it must come out at ~100% of that probe's rate: a FLOP count off by
+    # 2x (multiply-adds for FLOPs, say) or a rate in the wrong unit lands near 50% or 200%.
     rates, probes = [], []
-    for _ in range(5):
+    for _ in range(7):
         rates.append(row_rate())
         probes.append(next(p["gflops"] for p in machine_limit.probe((n,), ("xla",))))
-    rate = max(rates)
-    same_size = rate * flops_per_update / (max(probes) * 1e9)
-    print(f"row at {same_size:.0%} of the same-size probe; limit: {limit.describe()}")
+    ratios = sorted(r * flops_per_update / (p * 1e9) for r, p in zip(rates, probes))
+    same_size = ratios[len(ratios) // 2]
+    print(f"row at {same_size:.0%} of the same-size probe (median pair); limit: {limit.describe()}")
     assert 0.65 < same_size < 1.5, (rates, probes, flops_per_update)
+    rate = max(rates)
     cell = limit.share(rate, flops_per_update)
     assert cell.endswith(" (!)") == (rate * flops_per_update > limit.gflops * 1e9)
 
