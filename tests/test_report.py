@@ -281,3 +281,55 @@ def test_the_caption_names_each_q_r_fit_by_key_and_in_words():
     assert "Q_R of the robust critic attack: fit a19334afcd84 (150k TD steps on 10k transitions)." in paper_cpu
     quick = protocol_caption(collect(results / "quick" / "results.sqlite").protocol)
     assert "Q_R of the robust critic attack: fit e8bcd19d929a (20k TD steps on 10k transitions)." in quick
+
+
+def test_a_cell_with_runs_still_to_finish_is_left_out_whole_and_named(tmp_path):
+    """A running sweep: hopper-expert's 3 seeds are done, walker2d-expert has 1 done and 2 pending. The report
+    leaves walker2d-expert out (its one seed beside hopper's three would truncate every aggregate to one seed a
+    dataset) and names it in every caption; hopper-expert's interval is over all 3 of its seeds."""
+    jobs = [TrainJob("td3bc", d, "none", "", 0.0, s, 1000) for d in ("hopper-expert", "walker2d-expert")
+            for s in SEEDS]
+    store = Store(tmp_path / "running.sqlite")
+    store.add_jobs("running", jobs)
+    by_key = {j.key: j for j in jobs}
+    finished = []
+    while (job := store.claim()) is not None:
+        if by_key[job.key].dataset == "walker2d-expert" and by_key[job.key].seed > 0:
+            continue  # claimed and never finished: still running
+        for attack, eps in (("clean", 0.0), ("critic", 0.05)):
+            score = _score(by_key[job.key], attack, eps)
+            store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
+        store.finish(job.key, 1.0, 300.0, "nowhere", None)
+        finished.append(by_key[job.key])
+    store.close()
+    done = run_cli("report", str(tmp_path / "running.sqlite"), "--out", str(tmp_path / "out"), "--reps", "300")
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["datasets"] == ["hopper-expert"]
+    assert summary["protocol"]["left_out"] == ["TD3+BC on walker2d-expert (1 of 3 runs done)"]
+    clean = summary["table1"]["methods"]["TD3+BC"]["clean"]
+    assert clean["runs"] == 3 and clean["iqm"]["low"] < clean["iqm"]["high"]
+    for name in ("table1.md", "claims.md", "paper_comparison.md", "per_task.md"):
+        assert "Left out until all their runs are done: TD3+BC on walker2d-expert (1 of 3 runs done)." in (
+            tmp_path / "out" / name).read_text(), name
+
+
+def test_a_one_seed_cell_is_compared_with_the_paper_without_a_ci(tmp_path):
+    """One seed has no spread: paper_comparison shows its score as one run and places no paper value inside or
+    outside a zero-width interval (the direction of the change is still read)."""
+    jobs = [TrainJob("td3bc", "walker2d-expert", "none", "", 0.0, 0, 1000)]
+    store = Store(tmp_path / "one.sqlite")
+    store.add_jobs("one", jobs)
+    job = store.claim()
+    for attack, eps in (("clean", 0.0), ("critic", 0.05)):
+        score = _score(jobs[0], attack, eps)
+        store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
+    store.finish(job.key, 1.0, 300.0, "nowhere", None)
+    store.close()
+    done = run_cli("report", str(tmp_path / "one.sqlite"), "--out", str(tmp_path / "out"), "--reps", "100")
+    assert done.returncode == 0, done.stderr
+    cells = json.loads((tmp_path / "out" / "summary.json").read_text())["paper_comparison"]["per_dataset"]
+    critic = next(c for c in cells if c["evaluation"] == "critic@0.05")
+    assert critic["runs"] == 1 and critic["verdict"] == "same direction; one run: no CI"
+    text = (tmp_path / "out" / "paper_comparison.md").read_text()
+    assert f"{_score(jobs[0], 'critic', 0.05):.2f} (1 run)" in text and "orad's CI" not in text

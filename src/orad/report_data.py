@@ -124,10 +124,12 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     store = Store(store_path, read_only=True)  # a report never changes the store it reads
     try:
         with store.snapshot():  # one moment of a store a sweep may be writing: runs and evaluations agree
-            runs = {r["key"]: r for r in store.runs() if r["status"] == "done"}
+            every_run = store.runs()
             evals = store.evals()
     finally:
         store.close()
+    runs = {r["key"]: r for r in every_run if r["status"] == "done"}
+    unfinished = _unfinished_cells(every_run)
     # by_lam[method][dataset][lam] = Cell for that lambda
     by_lam: dict = defaultdict(lambda: defaultdict(dict))
     evaluations: dict = {}
@@ -139,6 +141,8 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
             continue
         config = json.loads(run["config"])
         method = method_name(config)
+        if (method, config["dataset"], config["lam"]) in unfinished:
+            continue
         meta[method] = {k: config[k] for k in ("algo", "defense", "training_attack")}
         used_runs.append({**config, "data": json.loads(run.get("data") or "null")})
         used_evals.append(row)
@@ -149,7 +153,8 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         cell.runs[config["seed"]] = {"wall_clock_s": run["wall_clock_s"], "updates_per_s": run["updates_per_s"],
                                      "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
     if not by_lam:
-        raise ConfigError(f"{store_path}: no finished runs with evaluations yet")
+        waiting = f" ({len(unfinished)} method x dataset cells still have runs to finish)" if unfinished else ""
+        raise ConfigError(f"{store_path}: no method has every run of a dataset finished and evaluated yet{waiting}")
     _check_one_build_per_name(store_path, used_runs)
     order = ["clean", *ATTACKS, WORST]  # the paper's order: random, critic, robust critic, actor
     ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
@@ -174,8 +179,27 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     methods = sorted(cells, key=lambda m: (next((i for i, a in enumerate(algos) if TITLES[a] == m.split(" + ")[0]),
                                                  len(algos)), " + " in m, m))
     datasets = sorted({d for ds in cells.values() for d in ds})
+    protocol = _protocol(used_runs, used_evals, datasets, select)
+    partly_done = {cell: count for cell, count in sorted(unfinished.items()) if count[0]}
+    if partly_done:  # the cells a reader could expect here and will not find (those with no run done are not)
+        protocol["left_out"] = [f"{m} on {d}{f' at lambda {lam:g}' if lam else ''} ({done} of {total} runs done)"
+                                for (m, d, lam), (done, total) in partly_done.items()]
     return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
-                     _protocol(used_runs, used_evals, datasets, select))
+                     protocol)
+
+
+def _unfinished_cells(every_run: list[dict]) -> dict:
+    """{(method, dataset, lambda): (runs done, runs in the store)} for the cells with a run not done (pending,
+    running, failed, or reopened for an evaluation). Such a cell is left out of the report whole: pooling the
+    seeds done so far would give a CI of one or two seeds beside cells of three, or (truncating every dataset of an
+    aggregate to its fewest seeds) throw away the seeds of the finished ones."""
+    counts: dict = defaultdict(lambda: [0, 0])
+    for run in every_run:
+        config = json.loads(run["config"])
+        count = counts[(method_name(config), config["dataset"], config["lam"])]
+        count[0] += run["status"] == "done"
+        count[1] += 1
+    return {cell: (done, total) for cell, (done, total) in counts.items() if done < total}
 
 
 WORST = "worst"  # the per-run lowest score over every attack at one eps (SA-DDPG's "strongest attack")
@@ -273,7 +297,9 @@ def protocol_caption(protocol: dict) -> str:
             f"{'/'.join(protocol['step_size']) or '-'} at eps {', '.join(f'{e:g}' for e in protocol['eps']) or '-'}; "
             f"lambda {lams} ({protocol['lambda_selection']} selection); datasets: {'; '.join(zoo)}; "
             f"normalized with {protocol['normalization']}."
-            + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text)
+            + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text
+            + (" Left out until all their runs are done: " + "; ".join(protocol["left_out"]) + "."
+               if protocol.get("left_out") else ""))
 
 
 def _profile_matrices(data, methods: list[str]) -> dict:

@@ -18,6 +18,7 @@ from orad import paper
 from orad.report_data import Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
 
 FLAT = 0.02  # a change of less than 2% either way counts as no change
+MIN_RUNS = 2  # fewer runs per dataset than this: no CI to place the paper's value in
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
 
@@ -51,12 +52,17 @@ def _inside(value: float, estimate: dict) -> str:
     return "paper inside orad's CI"
 
 
-def _cell(paper_value: float, paper_clean: float, estimate: dict, orad_clean: dict | None, attack: str) -> dict:
+def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, orad_clean: dict | None,
+          attack: str) -> dict:
+    """One comparison; `aggregate` is report_data._aggregate's (its `metric` estimate and its run count)."""
+    estimate = aggregate[metric]
     paper_change = _change(paper_value, paper_clean) if attack != "clean" else None
     orad_change = _change(estimate["value"], orad_clean["value"]) if attack != "clean" and orad_clean else None
-    verdict = "; ".join(v for v in (_direction(paper_change, orad_change), _inside(paper_value, estimate)) if v)
-    return {"paper": paper_value, "paper_change": paper_change, "orad": estimate, "orad_change": orad_change,
-            "verdict": verdict}
+    # a bootstrap of one run per dataset has no spread: its zero-width "CI" would put every paper value outside
+    inside = _inside(paper_value, estimate) if aggregate["runs"] >= MIN_RUNS else "one run: no CI"
+    verdict = "; ".join(v for v in (_direction(paper_change, orad_change), inside) if v)
+    return {"paper": paper_value, "paper_change": paper_change, "orad": estimate, "runs": aggregate["runs"],
+            "orad_change": orad_change, "verdict": verdict}
 
 
 def _method_note(meta: dict) -> str:
@@ -87,7 +93,7 @@ def compare(data: Collected, reps: int) -> dict:
                         out["per_dataset"].append({
                             "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
                             "source": row.source, "paper_std": row.std[attack],
-                            **_cell(row.values[attack], row.values["clean"], estimate["mean"], orad_clean, attack)})
+                            **_cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)})
             if len(mine) > 1:
                 means = paper.appendix_mean(meta["defense"], mine)
                 orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
@@ -96,7 +102,7 @@ def compare(data: Collected, reps: int) -> dict:
                     if estimate and means:
                         out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
                                               "evaluation": name,
-                                              **_cell(means[attack], means["clean"], estimate["mean"], orad_clean,
+                                              **_cell(means[attack], means["clean"], estimate, "mean", orad_clean,
                                                       attack)})
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
@@ -112,13 +118,15 @@ def compare(data: Collected, reps: int) -> dict:
             estimate = _aggregate(cells, name, list(table1.datasets), reps)
             if estimate:
                 out["table1"].append({"method": method, "evaluation": name,
-                                      **_cell(table1.values[attack], table1.values["clean"], estimate["iqm"],
+                                      **_cell(table1.values[attack], table1.values["clean"], estimate, "iqm",
                                               orad_clean, attack)})
     return out
 
 
 def _orad_text(cell: dict) -> str:
     e = cell["orad"]
+    if cell["runs"] < MIN_RUNS:
+        return f"{e['value']:.2f} (1 run)"
     return f"{e['value']:.2f} [{e['low']:.2f}, {e['high']:.2f}]"
 
 
