@@ -292,7 +292,6 @@ def test_a_cell_with_runs_still_to_finish_is_left_out_whole_and_named(tmp_path):
     store = Store(tmp_path / "running.sqlite")
     store.add_jobs("running", jobs)
     by_key = {j.key: j for j in jobs}
-    finished = []
     while (job := store.claim()) is not None:
         if by_key[job.key].dataset == "walker2d-expert" and by_key[job.key].seed > 0:
             continue  # claimed and never finished: still running
@@ -300,7 +299,6 @@ def test_a_cell_with_runs_still_to_finish_is_left_out_whole_and_named(tmp_path):
             score = _score(by_key[job.key], attack, eps)
             store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
         store.finish(job.key, 1.0, 300.0, "nowhere", None)
-        finished.append(by_key[job.key])
     store.close()
     done = run_cli("report", str(tmp_path / "running.sqlite"), "--out", str(tmp_path / "out"), "--reps", "300")
     assert done.returncode == 0, done.stderr

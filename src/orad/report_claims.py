@@ -30,12 +30,11 @@ A claim is only checked over datasets every method involved has; rows say how ma
 from __future__ import annotations
 
 from orad import paper, stats
-from orad.report_data import (Collected, dataset_type, evaluation_name, pooled_matrix, protocol_caption,
-                              score_matrix)
+from orad.report_data import (MIN_RUNS, Collected, dataset_type, evaluation_name, pooled_matrix,
+                              protocol_caption, score_matrix)
 
 FLAT = 0.02  # "does not improve": a gain of under 2% counts as none
 NULL_CLAIM = "no gain"
-MIN_RUNS = 2  # fewer runs per dataset than this: no verdict but inconclusive
 
 
 def _direction(difference: stats.Estimate, sense: str) -> str:

@@ -22,6 +22,7 @@ from orad.experiments.store import Store
 
 TITLES = {name: algo.title for name, algo in ALGORITHMS.items()}  # in the registry's order
 PAPER_EPS = 0.05
+MIN_RUNS = 2  # fewer runs per dataset than this: a bootstrap has no spread, so no CI and no verdict from one
 
 
 def method_name(config: dict) -> str:
@@ -129,7 +130,9 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     finally:
         store.close()
     runs = {r["key"]: r for r in every_run if r["status"] == "done"}
-    unfinished = _unfinished_cells(every_run)
+    configs = {r["key"]: json.loads(r["config"]) for r in every_run}  # parsed once: each run has ~13 evaluations
+    cell_of = {key: (method_name(c), c["dataset"], c["lam"]) for key, c in configs.items()}
+    unfinished = _unfinished_cells(every_run, cell_of)
     # by_lam[method][dataset][lam] = Cell for that lambda
     by_lam: dict = defaultdict(lambda: defaultdict(dict))
     evaluations: dict = {}
@@ -139,10 +142,9 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         run = runs.get(row["run_key"])
         if run is None:
             continue
-        config = json.loads(run["config"])
-        method = method_name(config)
-        if (method, config["dataset"], config["lam"]) in unfinished:
+        if cell_of[run["key"]] in unfinished:
             continue
+        config, method = configs[run["key"]], cell_of[run["key"]][0]
         meta[method] = {k: config[k] for k in ("algo", "defense", "training_attack")}
         used_runs.append({**config, "data": json.loads(run.get("data") or "null")})
         used_evals.append(row)
@@ -188,15 +190,14 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
                      protocol)
 
 
-def _unfinished_cells(every_run: list[dict]) -> dict:
+def _unfinished_cells(every_run: list[dict], cell_of: dict) -> dict:
     """{(method, dataset, lambda): (runs done, runs in the store)} for the cells with a run not done (pending,
     running, failed, or reopened for an evaluation). Such a cell is left out of the report whole: pooling the
     seeds done so far would give a CI of one or two seeds beside cells of three, or (truncating every dataset of an
-    aggregate to its fewest seeds) throw away the seeds of the finished ones."""
+    aggregate to its fewest seeds) throw away the seeds of the finished ones. `cell_of`: run key -> its cell."""
     counts: dict = defaultdict(lambda: [0, 0])
     for run in every_run:
-        config = json.loads(run["config"])
-        count = counts[(method_name(config), config["dataset"], config["lam"])]
+        count = counts[cell_of[run["key"]]]
         count[0] += run["status"] == "done"
         count[1] += 1
     return {cell: (done, total) for cell, (done, total) in counts.items() if done < total}

@@ -15,10 +15,9 @@ steps of 0.01, so orad's are taken at eps 0.05 (the comparison says so when the 
 from __future__ import annotations
 
 from orad import paper
-from orad.report_data import Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
+from orad.report_data import MIN_RUNS, Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
 
 FLAT = 0.02  # a change of less than 2% either way counts as no change
-MIN_RUNS = 2  # fewer runs per dataset than this: no CI to place the paper's value in
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
 
