@@ -105,6 +105,43 @@ def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
     assert "+7.5% (57/53)" in text  # the paper's stated IQMs do not give its stated +11%
 
 
+def _appendix(defense: str, dataset: str) -> dict:
+    return next(r.values for r in paper.appendix_rows() if r.defense == defense and r.datasets == (dataset,))
+
+
+def test_the_papers_same_datasets_change_is_its_appendix_over_the_rows_own_datasets(claims):
+    by_number, text, _ = claims
+    critic = next(r for r in by_number[1]["rows"] if r["comparison"] == "critic vs clean")
+    undefended = [_appendix("none", d) for d in NINE]
+    assert critic["paper_same_datasets"] == pytest.approx(
+        sum(v["critic"] for v in undefended) / sum(v["clean"] for v in undefended) - 1)
+    # A per-type row: only that type's three datasets, the four attacks pooled on each side.
+    expert = next(r for r in by_number[4]["rows"] if "on expert" in r["comparison"])
+    level = lambda defense: sum(_appendix(defense, d)[a] for d in NINE if d.endswith("-expert")  # noqa: E731
+                                and not d.endswith("medium-expert") for a in paper.PAPER_ATTACKS)
+    assert expert["paper_same_datasets"] == pytest.approx(level("actor") / level("none") - 1)
+    assert expert["paper_change"] is None  # the text states no per-type number
+    rel = expert["relative"]
+    assert expert["paper_same_inside"] == (rel["low"] <= expert["paper_same_datasets"] <= rel["high"])
+    assert "| paper, text (9 datasets) | inside CI | paper, same datasets | inside CI |" in text
+
+
+def test_a_partial_store_is_compared_with_the_paper_on_its_own_datasets(tmp_path):
+    jobs = [TrainJob("td3bc", "hopper-medium-expert", defense, defense if defense != "none" else "", float(defense != "none"),
+                     s, 1000) for defense in ("none", "actor") for s in SEEDS]
+    _fill(tmp_path / "results.sqlite", jobs)
+    checked = report_claims.check(report_data.collect(tmp_path / "results.sqlite"), 200)
+    rows = {r["comparison"]: r for c in checked["claims"] for r in c["rows"]}
+    none, actor = _appendix("none", "hopper-medium-expert"), _appendix("actor", "hopper-medium-expert")
+    assert rows["random vs clean"]["paper_same_datasets"] == pytest.approx(none["random"] / none["clean"] - 1)
+    under = rows["actor defense vs TD3+BC, under attack"]
+    assert under["paper_same_datasets"] == pytest.approx(
+        sum(actor[a] for a in paper.PAPER_ATTACKS) / sum(none[a] for a in paper.PAPER_ATTACKS) - 1)
+    assert under["paper_change"] == 0.11  # the nine-dataset text figure is still shown beside it
+    assert rows["actor defense vs TD3+BC, clean"]["paper_same_datasets"] == pytest.approx(
+        actor["clean"] / none["clean"] - 1)
+
+
 def test_one_run_per_dataset_gives_no_verdict(tmp_path):
     jobs = [TrainJob("td3bc", "hopper-expert", "none", "", 0.0, 0, 1000),
             TrainJob("td3bc", "hopper-expert", "actor", "actor", 1.0, 0, 1000)]

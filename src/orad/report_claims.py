@@ -23,7 +23,10 @@ MIN_RUNS runs per dataset on either side is inconclusive whatever its CI: a boot
   A claim made of several comparisons (the ranking; "every dataset type") is reproduced when all of them are,
   not reproduced when any is, else inconclusive.
 Separately, each row says whether the paper's own relative change lies inside orad's CI of it: the direction
-is what carries over from D4RL's datasets and 500k steps to orad's; the size need not.
+is what carries over from D4RL's datasets and 500k steps to orad's; the size need not. Two of the paper's
+numbers are shown: the text's (IQM over all nine datasets; claims 1-3 only) and the same change computed from
+the appendix's per-dataset means over exactly the datasets the row covers (a mean of means, as the appendix
+gives no per-run scores), so that a partial store, or a per-type row, is compared like with like.
 A claim is only checked over datasets every method involved has; rows say how many of the paper's nine.
 """
 
@@ -55,6 +58,18 @@ def _no_gain(comparison: stats.Comparison) -> str:
     return "inconclusive"
 
 
+def paper_same_datasets(x: tuple[str, tuple[str, ...]], y: tuple[str, tuple[str, ...]],
+                        datasets: list[str]) -> float | None:
+    """The paper's relative change of x over y from its appendix means over `datasets`: each side a
+    (defense, evaluations) pair, its level the mean over those datasets and evaluations (pooled attacks
+    weigh each attack x dataset equally, as orad's pooled IQM does). None when the appendix lacks a dataset."""
+    def level(defense: str, evaluations: tuple[str, ...]) -> float | None:
+        means = paper.appendix_mean(defense, datasets)
+        return None if means is None else sum(means[e] for e in evaluations) / len(evaluations)
+    top, bottom = level(*x), level(*y)
+    return None if top is None or bottom is None else top / bottom - 1
+
+
 def combine(verdicts: list[str]) -> str:
     if verdicts and all(v == "reproduced" for v in verdicts):
         return "reproduced"
@@ -82,24 +97,29 @@ def check(data: Collected, reps: int) -> dict:
         out["not_checked"].append("every claim: the store has no undefended TD3+BC runs")
         return out
     eps = paper.PAPER_EPS
-    attacked = [evaluation_name(a, eps) for a in paper.PAPER_ATTACKS]
+    four = paper.PAPER_ATTACKS
+    attacked = [evaluation_name(a, eps) for a in four]
     text = paper.text()
     base = data.cells[methods["none"]]
     have = lambda *ms: [d for d in text["datasets"] if all(d in data.cells[m] for m in ms)]  # noqa: E731
 
-    def row(label, x, y, paired, sense, paper_change, datasets, of=len(text["datasets"])):
+    def row(label, x, y, paired, sense, paper_change, datasets, same, of=len(text["datasets"])):
+        """`same`: the ((defense, evaluations), (defense, evaluations)) the row compares, for the paper's
+        same-datasets change."""
         if x is None or y is None:
             return None
         c = stats.compare_iqm(x, y, paired, reps=reps)
         verdict = _no_gain(c) if sense == NULL_CLAIM else _direction(c.difference, sense)
         if min(x.shape[0], y.shape[0]) < MIN_RUNS:  # one run per dataset: the bootstrap has no spread to show
             verdict = "inconclusive"
-        inside = None
-        if paper_change is not None and c.relative is not None:
-            inside = c.relative.low <= paper_change <= c.relative.high
+        def within(change):  # does orad's CI of the relative change hold the paper's?
+            return None if change is None or c.relative is None else c.relative.low <= change <= c.relative.high
+
+        same_change = paper_same_datasets(*same, datasets)
         return {"comparison": label, "expects": sense, "x": c.x, "y": c.y, "difference": c.difference.as_dict(),
                 "relative": c.relative.as_dict() if c.relative else None, "paper_change": paper_change,
-                "paper_inside": inside, "verdict": verdict, "datasets": len(datasets), "of": of,
+                "paper_inside": within(paper_change), "paper_same_datasets": same_change,
+                "paper_same_inside": within(same_change), "verdict": verdict, "datasets": len(datasets), "of": of,
                 "runs": [int(x.shape[0]), int(y.shape[0])]}
 
     def claim(number, statement, rows):
@@ -115,11 +135,13 @@ def check(data: Collected, reps: int) -> dict:
     clean = score_matrix(base, "clean", nine) if nine else None
     claim(1, "every attack lowers TD3+BC's score", [
         row(f"{a} vs clean", score_matrix(base, evaluation_name(a, eps), nine), clean, True, "lower",
-            p[a] / p["clean"] - 1, nine) for a in ("random", "actor", "critic", "robust_critic")] if nine else [])
+            p[a] / p["clean"] - 1, nine, (("none", (a,)), ("none", ("clean",))))
+        for a in ("random", "actor", "critic", "robust_critic")] if nine else [])
     order = ("robust_critic", "critic", "actor", "random")  # strongest first: lowest score first
     claim(2, "attack strength: robust critic > critic > actor > random", [
         row(f"{a} vs {b}", score_matrix(base, evaluation_name(a, eps), nine),
-            score_matrix(base, evaluation_name(b, eps), nine), True, "lower", p[a] / p[b] - 1, nine)
+            score_matrix(base, evaluation_name(b, eps), nine), True, "lower", p[a] / p[b] - 1, nine,
+            (("none", (a,)), ("none", (b,))))
         for a, b in zip(order, order[1:])] if nine else [])
 
     u, stated = text["under_attack"], text["under_attack_stated_change"]
@@ -129,18 +151,20 @@ def check(data: Collected, reps: int) -> dict:
             both = have(methods["none"], methods[defense])
             rows3.append(row(f"{defense} defense vs TD3+BC, under attack",
                              pooled_matrix(data.cells[methods[defense]], attacked, both), pooled_matrix(base, attacked, both),
-                             False, "higher", stated[defense], both) if both else None)
+                             False, "higher", stated[defense], both,
+                             ((defense, four), ("none", four))) if both else None)
     if {"actor", "critic"} <= methods.keys():
         both = have(methods["actor"], methods["critic"])
         rows3.append(row("actor defense vs critic defense, under attack",
                          pooled_matrix(data.cells[methods["actor"]], attacked, both),
                          pooled_matrix(data.cells[methods["critic"]], attacked, both), False, "higher",
-                         u["actor"] / u["critic"] - 1, both) if both else None)
+                         u["actor"] / u["critic"] - 1, both,
+                         (("actor", four), ("critic", four))) if both else None)
     claim(3, "both defenses raise the score under attack (actor +11%, critic +10%), the actor defense the most",
           rows3)
     if out["claims"] and out["claims"][-1]["number"] == 3:
         out["claims"][-1]["note"] = (
-            f"The paper's column holds its stated +11% and +10%; its stated IQMs give +"
+            f"The paper's text column holds its stated +11% and +10%; its stated IQMs give +"
             f"{100 * (u['actor'] / u['none'] - 1):.1f}% ({u['actor']}/{u['none']}) and +"
             f"{100 * (u['critic'] / u['none'] - 1):.1f}% ({u['critic']}/{u['none']}), and "
             f"{100 * (u['actor'] / u['critic'] - 1):+.1f}% for actor against critic defense.")
@@ -152,7 +176,8 @@ def check(data: Collected, reps: int) -> dict:
     if "actor" in methods:
         claim(4, "the actor defense beats TD3+BC under attack on every dataset type", [
             row(f"actor defense vs TD3+BC on {t}, under attack", pooled_matrix(data.cells[methods["actor"]], attacked, ds),
-                pooled_matrix(base, attacked, ds), False, "higher", None, ds, 3) if ds else None
+                pooled_matrix(base, attacked, ds), False, "higher", None, ds,
+                (("actor", four), ("none", four)), 3) if ds else None
             for t, ds in by_type("actor").items()])
     else:
         out["not_checked"].append("claim 4 (the actor defense on every dataset type): the store has no actor "
@@ -161,14 +186,16 @@ def check(data: Collected, reps: int) -> dict:
         types = by_type("critic")
         claim(5, "the critic defense does not improve on expert or medium-replay data, and does on medium-expert", [
             row(f"critic defense vs TD3+BC on {t}, under attack", pooled_matrix(data.cells[methods["critic"]], attacked, ds),
-                pooled_matrix(base, attacked, ds), False, "higher" if t == "medium-expert" else NULL_CLAIM, None, ds, 3)
+                pooled_matrix(base, attacked, ds), False, "higher" if t == "medium-expert" else NULL_CLAIM, None, ds,
+                (("critic", four), ("none", four)), 3)
             if ds else None for t, ds in types.items()])
     else:
         out["not_checked"].append("claim 5 (the critic defense per dataset type): the store has no critic defense "
                                   "trained with the critic attack")
     claim(6, "the defenses also improve TD3+BC in clean environments", [
         row(f"{d} defense vs TD3+BC, clean", score_matrix(data.cells[methods[d]], "clean", ds),
-            score_matrix(base, "clean", ds), False, "higher", None, ds) if (ds := have(methods["none"], methods[d]))
+            score_matrix(base, "clean", ds), False, "higher", None, ds, ((d, ("clean",)), ("none", ("clean",))))
+        if (ds := have(methods["none"], methods[d]))
         else None for d in ("actor", "critic") if d in methods])
     for claim_ in out["claims"]:
         claim_["partial"] = any(r["datasets"] < r["of"] for r in claim_["rows"])
@@ -183,12 +210,19 @@ def _percent(value: float | None) -> str:
     return "-" if value is None else f"{100 * value:+.0f}%"
 
 
+def _yes_no(inside: bool | None) -> str:
+    return "-" if inside is None else ("yes" if inside else "no")
+
+
 def render(checked: dict, data: Collected) -> str:
     parts = ["# The paper's claims about TD3+BC, checked against this store", "",
              protocol_caption(data.protocol), "",
              "Each row: IQM of x and of y (normalized scores), x - y and x's relative change with 95% "
              "stratified-bootstrap CIs, the paper's relative change and whether it lies inside orad's CI, and the "
-             "verdict by the rules below. Under attack = the paper's four attacks at eps "
+             "verdict by the rules below. The paper's change is given twice: as its text states it (IQM over "
+             "all nine datasets; claims 1-3 only), and from its appendix means over the row's own datasets "
+             "(a mean of per-dataset means; the like-for-like comparison while a store is partial, and the "
+             "only one per dataset type). Under attack = the paper's four attacks at eps "
              f"{paper.PAPER_EPS} pooled (each attack x dataset a task).", "",
              "Rules: 'x lower/higher than y' is reproduced when the CI of x - y lies entirely below/above 0, not "
              "reproduced when entirely on the other side, else inconclusive. 'No gain' is reproduced when the CI "
@@ -200,17 +234,19 @@ def render(checked: dict, data: Collected) -> str:
         parts += [f"## Claim {c['number']}: {c['statement']} -- **{c['verdict']}**{partial}", ""]
         if c.get("note"):
             parts += [c["note"], ""]
-        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] | paper "
-                  "| paper inside CI | datasets | runs per dataset (x / y) | verdict |",
-                  "|---|---|---:|---:|---|---|---:|---|---:|---:|---|"]
+        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] "
+                  "| paper, text (9 datasets) | inside CI | paper, same datasets | inside CI "
+                  "| datasets | runs per dataset (x / y) | verdict |",
+                  "|---|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
         for r in c["rows"]:
             d, rel = r["difference"], r["relative"]
             relative = f"{_percent(rel['value'])} [{_percent(rel['low'])}, {_percent(rel['high'])}]" if rel else "-"
-            inside = "-" if r["paper_inside"] is None else ("yes" if r["paper_inside"] else "no")
             expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
             cells = [r["comparison"], expects, _number(r["x"]), _number(r["y"]),
                      f"{_number(d['value'])} [{_number(d['low'])}, {_number(d['high'])}]", relative,
-                     _percent(r["paper_change"]), inside, f"{r['datasets']} of {r['of']}",
+                     _percent(r["paper_change"]), _yes_no(r["paper_inside"]),
+                     _percent(r["paper_same_datasets"]), _yes_no(r["paper_same_inside"]),
+                     f"{r['datasets']} of {r['of']}",
                      f"{r['runs'][0]} / {r['runs'][1]}", r["verdict"]]
             parts.append("| " + " | ".join(cells) + " |")
         parts.append("")
