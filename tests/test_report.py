@@ -220,6 +220,13 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
         [_score(j, "clean", 0.0) for j in jobs.values()
          if j.algo == "td3bc" and j.defense == "none" and j.dataset == "walker2d-expert"]) - 1)
     assert "same direction" in walker["verdict"]
+    # The paper's own 95% CI of its 5-seed mean: 67.27 +- t(0.975, 4) 8.77 / sqrt(5), t(0.975, 4) = 2.7764451.
+    assert walker["paper_ci"] == pytest.approx([67.27 - 2.7764451 * 8.77 / 5 ** 0.5, 67.27 + 2.7764451 * 8.77 / 5 ** 0.5])
+    for cell in comparison["per_dataset"]:  # the overlap verdict is the two intervals shown
+        (low, high), orad = cell["paper_ci"], cell["orad"]
+        expected = "CIs overlap" if low <= orad["high"] and orad["low"] <= high else "CIs DISJOINT"
+        assert cell["verdict"].endswith(expected), cell
+    assert any(c["verdict"].endswith("CIs DISJOINT") for c in comparison["per_dataset"])
     subset = [c for c in comparison["subset"] if c["method"] == "TD3+BC"]
     datasets = ["hopper-expert", "walker2d-expert", "walker2d-medium-replay"]
     assert subset and subset[0]["datasets"] == datasets
@@ -245,7 +252,7 @@ def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_pat
     assert done.returncode == 0, done.stderr
     assert hashlib.sha256(store.read_bytes()).hexdigest() == before  # a report never changes its store
     text = (tmp_path / "quick" / "paper_comparison.md").read_text()
-    assert "| TD3+BC | walker2d-expert | critic@0.05 | 67.27 +- 8.77 | -36% |" in text
+    assert "| TD3+BC | walker2d-expert | critic@0.05 | 67.27 +- 8.77 | [56.38, 78.16] | -36% |" in text
     assert "Table 1 is the IQM over walker2d-expert, walker2d-medium-expert, walker2d-medium-replay" in text
     assert "worst@0.05" in (tmp_path / "quick" / "table1.md").read_text()
     assert "twin sum, clean side trained" in (tmp_path / "quick" / "table1.md").read_text()

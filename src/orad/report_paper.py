@@ -8,11 +8,16 @@ Three comparisons, each only where both sides have the same thing:
   - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
     store has all three walker2d datasets for the algorithm.
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
-way, and whether the paper's value lies inside orad's CI. The paper's numbers were made at eps 0.05 with PGD 5
+way, and whether the paper's value lies inside orad's CI. A per-dataset cell also gets the paper's own 95% CI of
+its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std) and whether the two CIs
+overlap: the paper's value outside orad's CI says little when the paper's own seeds spread as widely (disjoint
+CIs are the evidence that the two differ). The paper's numbers were made at eps 0.05 with PGD 5
 steps of 0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
 """
 
 from __future__ import annotations
+
+import math
 
 from orad import paper
 from orad.report_data import MIN_RUNS, Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
@@ -49,6 +54,19 @@ def _inside(value: float, estimate: dict) -> str:
     if value > estimate["high"]:
         return "paper above orad's CI"
     return "paper inside orad's CI"
+
+
+def paper_interval(mean: float, std: float, seeds: int = paper.PAPER_SEEDS) -> tuple[float, float]:
+    """The 95% Student-t CI of the paper's mean from its mean +- std over `seeds` runs."""
+    from scipy.stats import t
+
+    half = t.ppf(0.975, seeds - 1) * std / math.sqrt(seeds)
+    return mean - half, mean + half
+
+
+def _overlap(interval: tuple[float, float], estimate: dict) -> str:
+    low, high = interval
+    return "CIs overlap" if low <= estimate["high"] and estimate["low"] <= high else "CIs DISJOINT"
 
 
 def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, orad_clean: dict | None,
@@ -89,10 +107,13 @@ def compare(data: Collected, reps: int) -> dict:
                 for attack, name in names.items():
                     estimate = _aggregate(cells, name, [dataset], reps)
                     if estimate:
+                        cell = _cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)
+                        interval = paper_interval(row.values[attack], row.std[attack])
+                        if cell["runs"] >= MIN_RUNS:
+                            cell["verdict"] += "; " + _overlap(interval, cell["orad"])
                         out["per_dataset"].append({
                             "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
-                            "source": row.source, "paper_std": row.std[attack],
-                            **_cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)})
+                            "source": row.source, "paper_std": row.std[attack], "paper_ci": list(interval), **cell})
             if len(mine) > 1:
                 means = paper.appendix_mean(meta["defense"], mine)
                 orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
@@ -139,15 +160,19 @@ def render(comparison: dict, data: Collected) -> str:
              "Verdicts: the direction of the change against clean on both sides (a change under 2% counts as "
              "none), and whether the paper's value lies inside orad's 95% bootstrap CI. With few seeds the CI "
              "only reflects the spread of those seeds, and orad's datasets are not D4RL's, so 'outside' is "
-             "expected for clean scores; the direction is the comparison that carries over.", ""]
+             "expected for clean scores; the direction is the comparison that carries over. Per dataset, the "
+             f"paper's own 95% CI of its mean (Student's t over its {paper.PAPER_SEEDS} seeds, the appendix's "
+             "std taken as the sample std) is given too, and whether it overlaps orad's: only disjoint CIs "
+             "show that the two differ.", ""]
     sources = paper.sources()
     if comparison["per_dataset"]:
         rows = [[c["method"], c["dataset"], c["evaluation"], f"{c['paper']:.2f} +- {c['paper_std']:.2f}",
-                 _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
+                 f"[{c['paper_ci'][0]:.2f}, {c['paper_ci'][1]:.2f}]", _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
         parts.append(_rows_table(
-            ["method", "dataset", "evaluation", "paper mean +- std", "paper vs clean", "orad mean [95% CI]",
+            ["method", "dataset", "evaluation", "paper mean +- std", "paper 95% CI", "paper vs clean",
+             "orad mean [95% CI]",
              "orad vs clean", "verdict"], rows, True,
             "## Per dataset: the paper's appendix (TD3+BC), mean over seeds\n\nSources: "
             + "; ".join(sources[s]["where"] for s in used) + "."))
