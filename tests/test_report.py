@@ -4,6 +4,7 @@ their definitions (IQM = 25% trimmed mean, % change, lambda selection, probabili
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -240,8 +241,6 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
 def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):
     """`orad report` on docs/results/quick/results.sqlite (a real store): paper_comparison.md with the
     paper's per-dataset rows for the walker2d and hopper datasets it has, and the worst-case column."""
-    from pathlib import Path
-
     import hashlib
     import shutil
 
@@ -262,7 +261,6 @@ def test_the_paper_cpu_readme_states_the_committed_stores_own_counts():
     """docs/results/paper-cpu/README.md's count of finished runs and evaluations is the committed store's
     (`make check-results` checks that the report beside it regenerates from that store)."""
     import re
-    from pathlib import Path
 
     folder = Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-cpu"
     stated = re.search(r"\*\*(\d+) of (\d+) runs\*\* done, with \*\*(\d+) evaluations\*\*",
@@ -279,7 +277,6 @@ def test_the_caption_names_each_q_r_fit_by_key_and_in_words():
     """A robust-critic evaluation's protocol names its Q_R fit by key and, since 2026-12-16, in words; the caption
     of every table says both (the committed paper-cpu store, re-evaluated with the authors' 150k TD steps). A store
     made before is read by key where the key is orad's default fit (the quick store's 20k)."""
-    from pathlib import Path
 
     from orad.report_data import collect, protocol_caption
 
@@ -317,6 +314,34 @@ def test_a_cell_with_runs_still_to_finish_is_left_out_whole_and_named(tmp_path):
     for name in ("table1.md", "claims.md", "paper_comparison.md", "per_task.md"):
         assert "Left out until all their runs are done: TD3+BC on walker2d-expert (1 of 3 runs done)." in (
             tmp_path / "out" / name).read_text(), name
+
+
+def test_unequal_seeds_between_datasets_are_named_in_the_caption(tmp_path):
+    """A finished sweep that gave hopper-expert 3 seeds and walker2d-expert 2: both enter the report, each
+    dataset's own row keeps all its seeds, an aggregate over both keeps 2 of each (a (seeds, datasets) matrix),
+    and the caption says so rather than dropping a seed silently."""
+    from orad.report_data import collect, protocol_caption, score_matrix
+
+    jobs = [TrainJob("td3bc", "hopper-expert", "none", "", 0.0, s, 1000) for s in SEEDS]
+    jobs += [TrainJob("td3bc", "walker2d-expert", "none", "", 0.0, s, 1000) for s in SEEDS[:2]]
+    store = Store(tmp_path / "unequal.sqlite")
+    store.add_jobs("unequal", jobs)
+    by_key = {j.key: j for j in jobs}
+    while (job := store.claim()) is not None:
+        score = _score(by_key[job.key], "clean", 0.0)
+        store.record_eval(job.key, "clean", 0.0, 2, score * 30, [score - 1, score + 1], 0.5)
+        store.finish(job.key, 1.0, 300.0, "nowhere", None)
+    store.close()
+    data = collect(tmp_path / "unequal.sqlite")
+    assert data.protocol["unequal_seeds"] == ["TD3+BC (hopper-expert 3, walker2d-expert 2)"]
+    assert "Seeds differ between datasets for TD3+BC (hopper-expert 3, walker2d-expert 2)" in protocol_caption(
+        data.protocol)
+    cells = data.cells["TD3+BC"]
+    assert score_matrix(cells, "clean", ["hopper-expert"]).shape == (3, 1)
+    both = score_matrix(cells, "clean", ["hopper-expert", "walker2d-expert"])
+    assert both.shape == (2, 2) and both[:, 0].tolist() == [_score(j, "clean", 0.0) for j in jobs[:2]]
+    assert "unequal_seeds" not in collect(Path(__file__).resolve().parents[1] / "docs" / "results" / "paper-cpu"
+                                          / "results.sqlite").protocol  # a preset's cells all have 3 seeds
 
 
 def test_a_one_seed_cell_is_compared_with_the_paper_without_a_ci(tmp_path):

@@ -4,7 +4,9 @@ Methods are (algorithm, defense, training attack); a task is a dataset; runs are
 each evaluation (clean, or an attack at an eps) the normalized scores form a (seeds, datasets) matrix, which
 stats.py aggregates (IQM, mean, median with 95% stratified-bootstrap CIs). A method's dataset enters the
 report only when every run of it in the store is done: a store a sweep is still filling shows finished cells
-at their full seed count, and every caption names the cells left out with runs done so far.
+at their full seed count, and every caption names the cells left out with runs done so far. Where a finished
+sweep gave a method's datasets different seed counts, an aggregate over several keeps each one's lowest seeds up
+to the fewest (a (seeds, datasets) matrix), and the caption names those methods.
 
 Which datasets are aggregated: the paper compares the three algorithms on walker2d only (Table 1) and TD3+BC's
 defenses on all nine datasets (its Figure 2). So Table 1 aggregates every method over the datasets that all

@@ -186,8 +186,23 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     if partly_done:  # the cells a reader could expect here and will not find (those with no run done are not)
         protocol["left_out"] = [f"{m} on {d}{f' at lambda {lam:g}' if lam else ''} ({done} of {total} runs done)"
                                 for (m, d, lam), (done, total) in partly_done.items()]
+    unequal = _unequal_seeds(cells, methods)
+    if unequal:
+        protocol["unequal_seeds"] = unequal
     return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
                      protocol)
+
+
+def _unequal_seeds(cells: dict, methods: list[str]) -> list[str]:
+    """The methods whose datasets hold different numbers of seeds, in words: an aggregate over several datasets
+    is a (seeds, datasets) matrix, so it keeps each dataset's first (lowest) seeds up to the fewest any has
+    (score_matrix), and the caption must say so. A preset gives every dataset the same seeds."""
+    out = []
+    for method in methods:
+        counts = {d: len(cells[method][d].runs) for d in sorted(cells[method])}
+        if len(set(counts.values())) > 1:
+            out.append(f"{method} ({', '.join(f'{d} {n}' for d, n in counts.items())})")
+    return out
 
 
 def _unfinished_cells(every_run: list[dict], cell_of: dict) -> dict:
@@ -300,7 +315,10 @@ def protocol_caption(protocol: dict) -> str:
             f"normalized with {protocol['normalization']}."
             + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text
             + (" Left out until all their runs are done: " + "; ".join(protocol["left_out"]) + "."
-               if protocol.get("left_out") else ""))
+               if protocol.get("left_out") else "")
+            + (" Seeds differ between datasets for " + "; ".join(protocol["unequal_seeds"]) + ": an aggregate "
+               "over several of them uses each dataset's lowest seeds, as many as the fewest has."
+               if protocol.get("unequal_seeds") else ""))
 
 
 def _profile_matrices(data, methods: list[str]) -> dict:
