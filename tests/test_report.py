@@ -223,7 +223,7 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     assert "same direction" in walker["verdict"]
     # The paper's own 95% CI of its 5-seed mean: 67.27 +- t(0.975, 4) 8.77 / sqrt(5), t(0.975, 4) = 2.7764451.
     assert walker["paper_ci"] == pytest.approx([67.27 - 2.7764451 * 8.77 / 5 ** 0.5, 67.27 + 2.7764451 * 8.77 / 5 ** 0.5])
-    for cell in comparison["per_dataset"]:  # the overlap verdict is the two intervals shown
+    for cell in comparison["per_dataset"] + comparison["subset"]:  # the overlap verdict is the two intervals shown
         (low, high), orad = cell["paper_ci"], cell["orad"]
         expected = "CIs overlap" if low <= orad["high"] and orad["low"] <= high else "CIs DISJOINT"
         assert cell["verdict"].endswith(expected), cell
@@ -236,6 +236,25 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     text = (root / "paper" / "paper_comparison.md").read_text()
     assert "67.27 +- 8.77" in text and "Protocol: training steps" in text
     assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()
+
+
+def test_the_papers_interval_of_a_mean_of_means_covers_its_true_value_95_percent_of_the_time():
+    """paper_interval from 5-seed means +- sample stds: one dataset gives the textbook t interval; equal stds over
+    k datasets give t(4k) s / sqrt(5k) (the pooled case); and for unequal spreads its coverage of the true mean
+    of means, simulated, is 95% within the simulation's noise (Welch-Satterthwaite is an approximation)."""
+    from orad.report_paper import paper_interval
+
+    low, high = paper_interval([67.27], [8.77])
+    assert (high - low) / 2 == pytest.approx(scipy_stats.t.ppf(0.975, 4) * 8.77 / 5 ** 0.5)
+    low, high = paper_interval([10.0, 20.0, 30.0], [4.0, 4.0, 4.0])
+    assert (low + high) / 2 == pytest.approx(20.0)
+    assert (high - low) / 2 == pytest.approx(scipy_stats.t.ppf(0.975, 12) * 4.0 / 15 ** 0.5)
+    rng = np.random.default_rng(0)
+    truth, spread = np.array([30.0, 100.0, 60.0]), np.array([2.0, 20.0, 8.0])
+    samples = rng.normal(truth, spread, (4000, 5, 3))  # trials x seeds x datasets
+    means, stds = samples.mean(axis=1), samples.std(axis=1, ddof=1)
+    covered = [lo <= truth.mean() <= hi for lo, hi in (paper_interval(list(m), list(s)) for m, s in zip(means, stds))]
+    assert np.mean(covered) == pytest.approx(0.95, abs=0.015)  # 4000 trials: the binomial sd is 0.0034
 
 
 def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):

@@ -8,8 +8,9 @@ Three comparisons, each only where both sides have the same thing:
   - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
     store has all three walker2d datasets for the algorithm.
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
-way, and whether the paper's value lies inside orad's CI. A per-dataset cell also gets the paper's own 95% CI of
-its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std) and whether the two CIs
+way, and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
+95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std; over several
+datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and whether the two CIs
 overlap: the paper's value outside orad's CI says little when the paper's own seeds spread as widely (disjoint
 CIs are the evidence that the two differ). The paper's numbers were made at eps 0.05 with PGD 5
 steps of 0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
@@ -56,12 +57,19 @@ def _inside(value: float, estimate: dict) -> str:
     return "paper inside orad's CI"
 
 
-def paper_interval(mean: float, std: float, seeds: int = paper.PAPER_SEEDS) -> tuple[float, float]:
-    """The 95% Student-t CI of the paper's mean from its mean +- std over `seeds` runs."""
+def paper_interval(means: list[float], stds: list[float], seeds: int = paper.PAPER_SEEDS) -> tuple[float, float]:
+    """The 95% Student-t CI of the paper's mean of per-dataset means, each from `seeds` runs with its std (one
+    dataset: the plain t interval; several: their variances of the mean summed, Welch-Satterthwaite's degrees of
+    freedom)."""
     from scipy.stats import t
 
-    half = t.ppf(0.975, seeds - 1) * std / math.sqrt(seeds)
-    return mean - half, mean + half
+    k = len(means)
+    variances = [std ** 2 / seeds / k ** 2 for std in stds]  # of each dataset's share of the mean of means
+    total = sum(variances)
+    freedom = total ** 2 / sum(v ** 2 / (seeds - 1) for v in variances) if total > 0 else seeds - 1
+    half = t.ppf(0.975, freedom) * math.sqrt(total)
+    centre = sum(means) / k
+    return centre - half, centre + half
 
 
 def _overlap(interval: tuple[float, float], estimate: dict) -> str:
@@ -108,7 +116,7 @@ def compare(data: Collected, reps: int) -> dict:
                     estimate = _aggregate(cells, name, [dataset], reps)
                     if estimate:
                         cell = _cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)
-                        interval = paper_interval(row.values[attack], row.std[attack])
+                        interval = paper_interval([row.values[attack]], [row.std[attack]])
                         if cell["runs"] >= MIN_RUNS:
                             cell["verdict"] += "; " + _overlap(interval, cell["orad"])
                         out["per_dataset"].append({
@@ -120,10 +128,13 @@ def compare(data: Collected, reps: int) -> dict:
                 for attack, name in names.items():
                     estimate = _aggregate(cells, name, mine, reps)
                     if estimate and means:
+                        cell = _cell(means[attack], means["clean"], estimate, "mean", orad_clean, attack)
+                        rows = [appendix[(meta["defense"], d)] for d in mine]
+                        interval = paper_interval([r.values[attack] for r in rows], [r.std[attack] for r in rows])
+                        if cell["runs"] >= MIN_RUNS:
+                            cell["verdict"] += "; " + _overlap(interval, cell["orad"])
                         out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
-                                              "evaluation": name,
-                                              **_cell(means[attack], means["clean"], estimate, "mean", orad_clean,
-                                                      attack)})
+                                              "evaluation": name, "paper_ci": list(interval), **cell})
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
         if table1 is None:
@@ -150,6 +161,10 @@ def _orad_text(cell: dict) -> str:
     return f"{e['value']:.2f} [{e['low']:.2f}, {e['high']:.2f}]"
 
 
+def _interval_text(interval: list[float]) -> str:
+    return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
 def render(comparison: dict, data: Collected) -> str:
     caption = protocol_caption(data.protocol)
     paper_protocol = (f"The paper: D4RL v2 datasets (gym, mujoco-py), {paper.PAPER_STEPS // 1000}k steps, "
@@ -160,29 +175,31 @@ def render(comparison: dict, data: Collected) -> str:
              "Verdicts: the direction of the change against clean on both sides (a change under 2% counts as "
              "none), and whether the paper's value lies inside orad's 95% bootstrap CI. With few seeds the CI "
              "only reflects the spread of those seeds, and orad's datasets are not D4RL's, so 'outside' is "
-             "expected for clean scores; the direction is the comparison that carries over. Per dataset, the "
-             f"paper's own 95% CI of its mean (Student's t over its {paper.PAPER_SEEDS} seeds, the appendix's "
-             "std taken as the sample std) is given too, and whether it overlaps orad's: only disjoint CIs "
+             "expected for clean scores; the direction is the comparison that carries over. The paper's own 95% "
+             f"CI of its mean (Student's t over its {paper.PAPER_SEEDS} seeds, the appendix's std taken as the "
+             "sample std; over several datasets, of the mean of their means, Welch-Satterthwaite degrees of "
+             "freedom) is given too, and whether it overlaps orad's: only disjoint CIs "
              "show that the two differ.", ""]
     sources = paper.sources()
     if comparison["per_dataset"]:
         rows = [[c["method"], c["dataset"], c["evaluation"], f"{c['paper']:.2f} +- {c['paper_std']:.2f}",
-                 f"[{c['paper_ci'][0]:.2f}, {c['paper_ci'][1]:.2f}]", _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
+                 _interval_text(c["paper_ci"]), _percent(c["paper_change"]), _orad_text(c),
+                 _percent(c["orad_change"]), c["verdict"]]
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
         parts.append(_rows_table(
             ["method", "dataset", "evaluation", "paper mean +- std", "paper 95% CI", "paper vs clean",
-             "orad mean [95% CI]",
-             "orad vs clean", "verdict"], rows, True,
+             "orad mean [95% CI]", "orad vs clean", "verdict"], rows, True,
             "## Per dataset: the paper's appendix (TD3+BC), mean over seeds\n\nSources: "
             + "; ".join(sources[s]["where"] for s in used) + "."))
     if comparison["subset"]:
         rows = [[c["method"], ", ".join(c["datasets"]), c["evaluation"], f"{c['paper']:.2f}",
-                 _percent(c["paper_change"]), _orad_text(c), _percent(c["orad_change"]), c["verdict"]]
+                 _interval_text(c["paper_ci"]), _percent(c["paper_change"]), _orad_text(c),
+                 _percent(c["orad_change"]), c["verdict"]]
                 for c in comparison["subset"]]
         parts.append(_rows_table(
-            ["method", "datasets", "evaluation", "paper mean", "paper vs clean", "orad mean [95% CI]",
-             "orad vs clean", "verdict"], rows, True,
+            ["method", "datasets", "evaluation", "paper mean", "paper 95% CI", "paper vs clean",
+             "orad mean [95% CI]", "orad vs clean", "verdict"], rows, True,
             "## Over the datasets both have: the mean of all runs (the paper's from its appendix rows of exactly "
             "these datasets)"))
     if comparison["table1"]:
