@@ -72,9 +72,14 @@ def paper_interval(means: list[float], stds: list[float], seeds: int = paper.PAP
     return centre - half, centre + half
 
 
-def _overlap(interval: tuple[float, float], estimate: dict) -> str:
-    low, high = interval
-    return "CIs overlap" if low <= estimate["high"] and estimate["low"] <= high else "CIs DISJOINT"
+def _with_paper_interval(cell: dict, rows: list, attack: str) -> dict:
+    """`cell` with the paper's CI over its appendix `rows` (one per dataset) and, when orad's side has a CI,
+    whether the two overlap appended to the verdict."""
+    low, high = paper_interval([r.values[attack] for r in rows], [r.std[attack] for r in rows])
+    if cell["runs"] >= MIN_RUNS:
+        e = cell["orad"]
+        cell["verdict"] += "; " + ("CIs overlap" if low <= e["high"] and e["low"] <= high else "CIs DISJOINT")
+    return {"paper_ci": [low, high], **cell}
 
 
 def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, orad_clean: dict | None,
@@ -116,12 +121,10 @@ def compare(data: Collected, reps: int) -> dict:
                     estimate = _aggregate(cells, name, [dataset], reps)
                     if estimate:
                         cell = _cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)
-                        interval = paper_interval([row.values[attack]], [row.std[attack]])
-                        if cell["runs"] >= MIN_RUNS:
-                            cell["verdict"] += "; " + _overlap(interval, cell["orad"])
                         out["per_dataset"].append({
                             "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
-                            "source": row.source, "paper_std": row.std[attack], "paper_ci": list(interval), **cell})
+                            "source": row.source, "paper_std": row.std[attack],
+                            **_with_paper_interval(cell, [row], attack)})
             if len(mine) > 1:
                 means = paper.appendix_mean(meta["defense"], mine)
                 orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
@@ -130,11 +133,9 @@ def compare(data: Collected, reps: int) -> dict:
                     if estimate and means:
                         cell = _cell(means[attack], means["clean"], estimate, "mean", orad_clean, attack)
                         rows = [appendix[(meta["defense"], d)] for d in mine]
-                        interval = paper_interval([r.values[attack] for r in rows], [r.std[attack] for r in rows])
-                        if cell["runs"] >= MIN_RUNS:
-                            cell["verdict"] += "; " + _overlap(interval, cell["orad"])
                         out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
-                                              "evaluation": name, "paper_ci": list(interval), **cell})
+                                              "evaluation": name,
+                                              **_with_paper_interval(cell, rows, attack)})
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
         if table1 is None:
