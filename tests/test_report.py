@@ -171,6 +171,22 @@ def test_runs_of_one_dataset_name_on_two_builds_are_not_pooled(tmp_path):
     assert not (tmp_path / "out" / "table1.md").exists()
 
 
+def test_builds_of_one_zoo_entry_on_two_cpus_are_pooled_and_named_in_the_caption(tmp_path):
+    jobs = [TrainJob("td3bc", "hopper-medium", "none", "", 0.0, s, 1000) for s in (0, 1)]
+    store = Store(tmp_path / "two-cpus.sqlite")
+    store.add_jobs("two-cpus", jobs)
+    for sha in ("a" * 64, "b" * 64):  # one zoo entry, built on two machines: other bytes, the same protocol
+        job = store.claim()
+        store.record_eval(job.key, "clean", 0.0, 2, 900.0, [30.0, 31.0], 0.5)
+        store.finish(job.key, 1.0, 1000.0, "nowhere", None, {"source": "hopper-medium", "transitions": 1000,
+                                                             "sha256": sha, "zoo_version": 2, "zoo_digest": "d" * 64})
+    store.close()
+    done = run_cli("report", str(tmp_path / "two-cpus.sqlite"), "--out", str(tmp_path / "out"))
+    assert done.returncode == 0, done.stderr
+    table = (tmp_path / "out" / "table1.md").read_text()
+    assert "Runs on hopper-medium (2 builds) trained on builds of the same zoo entry made on different CPUs" in table
+
+
 def test_a_new_report_replaces_the_old_one_and_leaves_other_files_alone(tmp_path):
     """A store with clean scores and no learning curve has no robustness curve or learning-curve figure to
     draw: the older report's figures of those names are removed, not left beside the new tables; a README in

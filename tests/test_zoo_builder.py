@@ -315,6 +315,34 @@ def test_a_changed_zoo_entry_rebuilds_the_cache_and_a_store_of_the_old_build_tak
     assert "holds runs on hopper-medium-replay built from zoo v2" in again.stderr and "Use a new --store" in again.stderr
 
 
+def test_two_processes_wanting_one_dataset_build_it_once_and_a_sweep_builds_only_for_unfinished_runs(
+        test_zoo, tmp_path, monkeypatch):
+    from orad.data import registry
+    from orad.experiments import runner, spec as spec_module
+    from orad.experiments.store import Store
+
+    monkeypatch.setenv("ORAD_ZOO", str(test_zoo))
+    monkeypatch.setenv("ORAD_HOME", str(tmp_path / "serial"))
+    serial = zoo.sha256_of(registry.ensure_built("hopper-medium-replay", progress=False))
+    env = {**os.environ, "ORAD_ZOO": str(test_zoo), "ORAD_HOME": str(tmp_path / "shared")}
+    command = [sys.executable, "-m", "orad.cli", "data", "build", "hopper-medium-replay", "--no-progress"]
+    both = [subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for _ in range(2)]
+    outputs = [p.communicate(timeout=300) for p in both]
+    assert [p.returncode for p in both] == [0, 0], outputs
+    logs = "".join(out + err for out, err in outputs)
+    assert logs.count("building dataset hopper-medium-replay into") == 1, logs  # the second waited and read it
+    assert logs.count(f"sha256 {serial}") == 2  # both report the one file, the bytes a lone build writes
+
+    sweep = spec_module.parse(SWEEP_SPEC.replace('datasets = ["hopper-medium-replay"]',
+                                                 'datasets = ["hopper-medium-replay", "hopper-standin"]'))
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs(sweep.name, list(sweep.jobs))
+    assert runner._datasets_with_work(sweep, store) == ["hopper-medium-replay", "hopper-standin"]
+    store.finish(next(j.key for j in sweep.jobs if j.dataset == "hopper-medium-replay"), 1.0, 1.0, "run")
+    assert runner._datasets_with_work(sweep, store) == ["hopper-standin"]  # a finished run's data is not rebuilt
+
+
 SWEEP_SPEC = """
 name = "zoo-change"
 [train]

@@ -101,19 +101,28 @@ class Collected:
         return [n for n, a, e in self.evaluations if a == "clean" or abs(e - eps) < 1e-12]
 
 
-def _check_one_build_per_name(store_path, configs: list[dict]) -> None:
-    """A dataset name whose runs trained on different data (an earlier zoo's build and today's) is refused:
-    pooling them would report two behaviour policies as one dataset."""
+def _builds_per_name(store_path, configs: list[dict]) -> dict[str, int]:
+    """{dataset: how many builds of it the runs trained on}, for the names with more than one build of the same
+    zoo entry: the builder is deterministic on one machine, but its bytes depend on the CPU (float rounding
+    differs between instruction sets and the simulation amplifies it), so a campaign spread over machines holds
+    several equivalent draws of one protocol, named in the caption. A name whose runs trained on data from
+    different zoo entries (an earlier zoo's build and today's) or on different files is refused: pooling them
+    would report two behaviour policies as one dataset."""
+    sources: dict = defaultdict(set)
     builds: dict = defaultdict(set)
     for config in configs:
-        if config["data"]:
-            builds[config["dataset"]].add((config["data"].get("zoo_version"), config["data"]["sha256"]))
-    for dataset, found in sorted(builds.items()):
-        if len(found) > 1:
-            versions = ", ".join(f"{'zoo v' + str(v) if v else 'a file'} (sha256 {sha[:12]})" for v, sha in sorted(
+        data = config["data"]
+        if data:
+            same_protocol = data.get("zoo_digest") or data["sha256"]  # a file without a zoo is its bytes
+            sources[config["dataset"]].add((data.get("zoo_version"), same_protocol, data["sha256"]))
+            builds[config["dataset"]].add(data["sha256"])
+    for dataset, found in sorted(sources.items()):
+        if len({(version, source) for version, source, _ in found}) > 1:
+            versions = ", ".join(f"{'zoo v' + str(v) if v else 'a file'} (sha256 {sha[:12]})" for v, _, sha in sorted(
                 found, key=str))
             raise ConfigError(f"{store_path}: the runs on {dataset} trained on {len(found)} different builds of it "
                               f"({versions}); report them from separate stores")
+    return {dataset: len(shas) for dataset, shas in sorted(builds.items()) if len(shas) > 1}
 
 
 def collect(store_path: str | Path, select: str = "paper") -> Collected:
@@ -157,7 +166,7 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     if not by_lam:
         waiting = f" ({len(unfinished)} method x dataset cells still have runs to finish)" if unfinished else ""
         raise ConfigError(f"{store_path}: no method has every run of a dataset finished and evaluated yet{waiting}")
-    _check_one_build_per_name(store_path, used_runs)
+    builds_per_name = _builds_per_name(store_path, used_runs)
     order = ["clean", *ATTACKS, WORST]  # the paper's order: random, critic, robust critic, actor
     ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
     attacked = [n for n, a, _ in ordered if a != "clean"]
@@ -189,6 +198,8 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     unequal = _unequal_seeds(cells, methods)
     if unequal:
         protocol["unequal_seeds"] = unequal
+    if builds := {d: n for d, n in builds_per_name.items() if d in datasets}:
+        protocol["builds_per_dataset"] = builds
     return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
                      protocol)
 
@@ -318,7 +329,10 @@ def protocol_caption(protocol: dict) -> str:
                if protocol.get("left_out") else "")
             + (" Seeds differ between datasets for " + "; ".join(protocol["unequal_seeds"]) + ": an aggregate "
                "over several of them uses each dataset's lowest seeds, as many as the fewest has."
-               if protocol.get("unequal_seeds") else ""))
+               if protocol.get("unequal_seeds") else "")
+            + (" Runs on " + ", ".join(f"{d} ({n} builds)" for d, n in protocol["builds_per_dataset"].items())
+               + " trained on builds of the same zoo entry made on different CPUs (equal in distribution, not in "
+               "bytes: docs/FIDELITY.md)." if protocol.get("builds_per_dataset") else ""))
 
 
 def _profile_matrices(data, methods: list[str]) -> dict:

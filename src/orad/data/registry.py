@@ -57,26 +57,58 @@ def expected_size(name: str) -> int | None:
         return None
 
 
-def ensure_built(name: str, log: Callable[[str], None] = lambda _: None, progress: bool = True) -> Path:
-    """The cached file of a named dataset, built first if missing or built from another zoo entry (written
-    atomically: a killed build leaves no file that could be taken for a finished one)."""
+def build_reason(name: str) -> str | None:
+    """Why the named dataset must be built now ("first use", or how the zoo changed), None when the cached file
+    is what today's zoo builds."""
     if name not in BUILDERS:
         raise DatasetError(f"unknown dataset {name!r}; valid names: {', '.join(dataset_names())}")
     path = cached_path(name)
-    reason = "first use"
-    if path.is_file():  # a cached file is reused only if it is what today's zoo builds
-        reason = None if name == standin.NAME else builder.stale_reason(name, d4rl.read_metadata(path))
-    if reason:
-        log(f"building dataset {name} into {path} ({reason})")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise DatasetError(f"cannot create the cache folder {path.parent}: {err.strerror}; set ORAD_HOME") from None
-        if not os.access(path.parent, os.W_OK):
-            raise DatasetError(f"the cache folder {path.parent} is not writable; set ORAD_HOME to another folder")
-        with build_progress(name, progress) as bar:
-            BUILDERS[name](path, bar)
+    if not path.is_file():
+        return "first use"
+    return None if name == standin.NAME else builder.stale_reason(name, d4rl.read_metadata(path))
+
+
+def ensure_built(name: str, log: Callable[[str], None] = lambda _: None, progress: bool = True) -> Path:
+    """The cached file of a named dataset, built first if missing or built from another zoo entry (written
+    atomically: a killed build leaves no file that could be taken for a finished one)."""
+    if not build_reason(name):
+        return cached_path(name)
+    path = cached_path(name)
+    with _build_lock(path, name, log):
+        reason = build_reason(name)  # another process may have built it while this one waited
+        if reason:
+            _build(name, path, reason, log, progress)
     return path
+
+
+@contextlib.contextmanager
+def _build_lock(path: Path, name: str, log: Callable[[str], None]):
+    """Hold an exclusive lock beside the cached file while building it, so that sweep workers needing the same
+    dataset at once make it once: the second waits, then reads what the first wrote."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DatasetError(f"cannot create the cache folder {path.parent}: {err.strerror}; set ORAD_HOME") from None
+    if not os.access(path.parent, os.W_OK):
+        raise DatasetError(f"the cache folder {path.parent} is not writable; set ORAD_HOME to another folder")
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: builds are still atomic, at worst made twice
+        yield
+        return
+    with open(path.parent / f".{path.name}.lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"waiting for another process building dataset {name}")
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield
+
+
+def _build(name: str, path: Path, reason: str, log: Callable[[str], None], progress: bool) -> None:
+    log(f"building dataset {name} into {path} ({reason})")
+    with build_progress(name, progress) as bar:
+        BUILDERS[name](path, bar)
 
 
 @contextlib.contextmanager

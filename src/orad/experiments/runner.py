@@ -1,7 +1,7 @@
 """Run a sweep: every job of a spec trained and evaluated, recorded in the results store, resumable.
 
-`run_sweep(spec, store_path, workers=N)` adds the spec's jobs to the store, builds the datasets they name
-(once, before any worker starts), then starts N workers: with the local backend N processes, one per core,
+`run_sweep(spec, store_path, workers=N)` adds the spec's jobs to the store, checks that the datasets its
+unfinished jobs name can be built (each is built by the first worker that needs it), then starts N workers: with the local backend N processes, one per core,
 each pinned to its core with a single-threaded XLA (on a compute-bound CPU that beats one process using every
 core); with the Ray backend N one-CPU Ray tasks (a local Ray instance bound to 127.0.0.1, or the cluster at
 `address`; the store and the run directories must then be on a filesystem every node sees). Either way the
@@ -270,6 +270,28 @@ def _start_ray(workers: int, address: str | None, log):
     return ray, remote
 
 
+def _datasets_with_work(spec: ExperimentSpec, store: Store) -> list[str]:
+    """The named datasets of the spec's jobs still pending or in flight, in the order the workers reach them."""
+    from orad.data.registry import BUILDERS
+
+    status = {run["key"]: run["status"] for run in store.runs()}
+    return [d for d in dict.fromkeys(j.dataset for j in spec.jobs if status.get(j.key) in ("pending", "running"))
+            if d in BUILDERS]  # a path is read by each worker as it is
+
+
+def _check_buildable(names: list[str]) -> None:
+    """Refuse, before any worker starts, a named dataset the zoo cannot build. The building itself is left to
+    the first worker that needs each one (under a lock, so a second worker waits for that build): a resumed
+    sweep on a new machine then makes only the data of the runs it reaches, while the other core trains."""
+    from orad.data.registry import build_reason, expected_size
+
+    for name in names:
+        if build_reason(name) and expected_size(name) is None:
+            from orad.errors import DatasetError
+
+            raise DatasetError(f"dataset {name}: the zoo has no behaviour policies to build it from yet")
+
+
 def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
               log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None,
               vmap: int = 1, tracking=None) -> dict[str, int]:
@@ -283,8 +305,6 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     if not isinstance(vmap, int) or isinstance(vmap, bool) or vmap < 1:
         raise ConfigError(f"--vmap must be a positive integer (got {vmap!r})")
     check_auxiliaries(spec)
-    from orad.data.registry import BUILDERS, ensure_built
-
     store_path = Path(store_path)
     store = Store(store_path)
     check_same_zoo(store, {job.dataset for job in spec.jobs})
@@ -296,11 +316,9 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         list(algo_of), lambda key: [(a, e, spec.evaluation.protocol(a, algo_of[key])) for a, e in spec.evaluations])
     log(f"sweep {spec.name}: {total} runs x {len(spec.evaluations)} evaluations, store {store_path} "
         f"({added} new, {total - added} already there" + (f", {reopened} to evaluate again" if reopened else "") + ")")
-    for dataset in dict.fromkeys(j.dataset for j in spec.jobs):
-        if dataset in BUILDERS:  # a path is read by each worker as it is
-            ensure_built(dataset, log=log)
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     workers = workers or len(cpus)
+    _check_buildable(_datasets_with_work(spec, store))
     started, done_at_start = time.time(), store.counts()["done"]
     if backend == "ray":
         ray, remote = _start_ray(workers, address, log)
