@@ -44,12 +44,16 @@ def _raylets() -> dict[int, psutil.Process]:
 
 
 @pytest.fixture
-def cluster(tmp_path):
+def cluster(tmp_path, monkeypatch):
     """A head (GCS on a free loopback port) and a second node joined with `ray start --address`, stopped and
     cleaned up afterwards. Yields (address, the second node's raylet process)."""
+    import secrets
     import shutil
     import tempfile
 
+    # Ray >= 2.61 starts a cluster only with an auth token; this cluster's own, in the environment every node
+    # and driver started here inherits (never the user's ~/.ray/auth_token, which a fresh machine lacks)
+    monkeypatch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
     temp = tempfile.mkdtemp(prefix="oradray", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
     port, second_manager = _free_port(), _free_port()
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}

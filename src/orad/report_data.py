@@ -108,21 +108,18 @@ def _builds_per_name(store_path, configs: list[dict]) -> dict[str, int]:
     several equivalent draws of one protocol, named in the caption. A name whose runs trained on data from
     different zoo entries (an earlier zoo's build and today's) or on different files is refused: pooling them
     would report two behaviour policies as one dataset."""
-    sources: dict = defaultdict(set)
-    builds: dict = defaultdict(set)
+    builds: dict = defaultdict(dict)  # dataset -> sha256 -> its (zoo version, zoo digest); a digest may be unrecorded
     for config in configs:
-        data = config["data"]
-        if data:
-            same_protocol = data.get("zoo_digest") or data["sha256"]  # a file without a zoo is its bytes
-            sources[config["dataset"]].add((data.get("zoo_version"), same_protocol, data["sha256"]))
-            builds[config["dataset"]].add(data["sha256"])
-    for dataset, found in sorted(sources.items()):
-        if len({(version, source) for version, source, _ in found}) > 1:
-            versions = ", ".join(f"{'zoo v' + str(v) if v else 'a file'} (sha256 {sha[:12]})" for v, _, sha in sorted(
-                found, key=str))
+        if data := config["data"]:
+            builds[config["dataset"]][data["sha256"]] = (data.get("zoo_version"), data.get("zoo_digest"))
+    for dataset, found in sorted(builds.items()):
+        entries = set(found.values())
+        if len(found) > 1 and (len(entries) > 1 or None in {digest for _, digest in entries}):
+            versions = ", ".join(f"{'zoo v' + str(v) if v else 'a file'} (sha256 {sha[:12]})"
+                                 for sha, (v, _) in sorted(found.items(), key=lambda item: str(item[1]) + item[0]))
             raise ConfigError(f"{store_path}: the runs on {dataset} trained on {len(found)} different builds of it "
                               f"({versions}); report them from separate stores")
-    return {dataset: len(shas) for dataset, shas in sorted(builds.items()) if len(shas) > 1}
+    return {dataset: len(found) for dataset, found in sorted(builds.items()) if len(found) > 1}
 
 
 def collect(store_path: str | Path, select: str = "paper") -> Collected:
