@@ -71,9 +71,9 @@ def build_reason(name: str) -> str | None:
 def ensure_built(name: str, log: Callable[[str], None] = lambda _: None, progress: bool = True) -> Path:
     """The cached file of a named dataset, built first if missing or built from another zoo entry (written
     atomically: a killed build leaves no file that could be taken for a finished one)."""
-    if not build_reason(name):
-        return cached_path(name)
     path = cached_path(name)
+    if not build_reason(name):
+        return path
     with _build_lock(path, name, log):
         reason = build_reason(name)  # another process may have built it while this one waited
         if reason:

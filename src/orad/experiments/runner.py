@@ -21,7 +21,7 @@ import time
 import traceback
 from pathlib import Path
 
-from orad.errors import OradError
+from orad.errors import DatasetError, OradError
 from orad.experiments.spec import ExperimentSpec, TrainJob
 from orad.experiments.store import Store
 from orad.rundir import RunDir
@@ -287,8 +287,6 @@ def _check_buildable(names: list[str]) -> None:
 
     for name in names:
         if build_reason(name) and expected_size(name) is None:
-            from orad.errors import DatasetError
-
             raise DatasetError(f"dataset {name}: the zoo has no behaviour policies to build it from yet")
 
 
