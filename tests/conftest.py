@@ -17,12 +17,6 @@ def orad_home(tmp_path_factory) -> Path:
     """Every test session gets its own cache, so tests never read a user's datasets."""
     home = tmp_path_factory.mktemp("orad_home")
     os.environ["ORAD_HOME"] = str(home)
-    # ... except compiled programs: both pytest-xdist workers (and the CLI processes they start) share one
-    # compilation cache for the run, so a program one worker compiled is read by the other (compiling is about
-    # half of this suite's CPU time). Under xdist each worker's basetemp is a folder of the run's own.
-    base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(shared / "jax-cache")
     return home
 
 

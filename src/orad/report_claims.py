@@ -33,7 +33,7 @@ A claim is only checked over datasets every method involved has; rows say how ma
 from __future__ import annotations
 
 from orad import paper, stats
-from orad.report_data import (MIN_RUNS, Collected, dataset_type, evaluation_name, pooled_matrix,
+from orad.report_data import (MIN_RUNS, Collected, dataset_type, evaluation_name, percent, pooled_matrix,
                               protocol_caption, score_matrix)
 
 FLAT = 0.02  # "does not improve": a gain of under 2% counts as none
@@ -206,10 +206,6 @@ def _number(value: float) -> str:
     return f"{value:.1f}"
 
 
-def _percent(value: float | None) -> str:
-    return "-" if value is None else f"{100 * value:+.0f}%"
-
-
 def _yes_no(inside: bool | None) -> str:
     return "-" if inside is None else ("yes" if inside else "no")
 
@@ -240,12 +236,12 @@ def render(checked: dict, data: Collected) -> str:
                   "|---|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
         for r in c["rows"]:
             d, rel = r["difference"], r["relative"]
-            relative = f"{_percent(rel['value'])} [{_percent(rel['low'])}, {_percent(rel['high'])}]" if rel else "-"
+            relative = f"{percent(rel['value'])} [{percent(rel['low'])}, {percent(rel['high'])}]" if rel else "-"
             expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
             cells = [r["comparison"], expects, _number(r["x"]), _number(r["y"]),
                      f"{_number(d['value'])} [{_number(d['low'])}, {_number(d['high'])}]", relative,
-                     _percent(r["paper_change"]), _yes_no(r["paper_inside"]),
-                     _percent(r["paper_same_datasets"]), _yes_no(r["paper_same_inside"]),
+                     percent(r["paper_change"]), _yes_no(r["paper_inside"]),
+                     percent(r["paper_same_datasets"]), _yes_no(r["paper_same_inside"]),
                      f"{r['datasets']} of {r['of']}",
                      f"{r['runs'][0]} / {r['runs'][1]}", r["verdict"]]
             parts.append("| " + " | ".join(cells) + " |")

@@ -383,6 +383,11 @@ def _aggregate(cells: dict, evaluation: str, datasets: list[str], reps: int) -> 
     return _AGGREGATES[key]
 
 
+def percent(change: float | None) -> str:
+    """A relative change as the report prints it (+11%), '-' where there is none."""
+    return "-" if change is None else f"{100 * change:+.0f}%"
+
+
 def _rows_table(header: list[str], rows: list[list[str]], markdown: bool, caption: str) -> str:
     if markdown:
         lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -21,7 +21,8 @@ from __future__ import annotations
 import math
 
 from orad import paper
-from orad.report_data import MIN_RUNS, Collected, _aggregate, _rows_table, evaluation_name, protocol_caption
+from orad.report_data import (MIN_RUNS, Collected, _aggregate, _rows_table, evaluation_name, percent,
+                              protocol_caption)
 
 FLAT = 0.02  # a change of less than 2% either way counts as no change
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
@@ -29,10 +30,6 @@ PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's ex
 
 def _change(value: float, clean: float) -> float | None:
     return value / clean - 1 if clean else None
-
-
-def _percent(change: float | None) -> str:
-    return "-" if change is None else f"{100 * change:+.0f}%"
 
 
 def _direction(paper_change: float | None, orad_change: float | None) -> str:
@@ -184,8 +181,8 @@ def render(comparison: dict, data: Collected) -> str:
     sources = paper.sources()
     if comparison["per_dataset"]:
         rows = [[c["method"], c["dataset"], c["evaluation"], f"{c['paper']:.2f} +- {c['paper_std']:.2f}",
-                 _interval_text(c["paper_ci"]), _percent(c["paper_change"]), _orad_text(c),
-                 _percent(c["orad_change"]), c["verdict"]]
+                 _interval_text(c["paper_ci"]), percent(c["paper_change"]), _orad_text(c),
+                 percent(c["orad_change"]), c["verdict"]]
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
         parts.append(_rows_table(
@@ -195,8 +192,8 @@ def render(comparison: dict, data: Collected) -> str:
             + "; ".join(sources[s]["where"] for s in used) + "."))
     if comparison["subset"]:
         rows = [[c["method"], ", ".join(c["datasets"]), c["evaluation"], f"{c['paper']:.2f}",
-                 _interval_text(c["paper_ci"]), _percent(c["paper_change"]), _orad_text(c),
-                 _percent(c["orad_change"]), c["verdict"]]
+                 _interval_text(c["paper_ci"]), percent(c["paper_change"]), _orad_text(c),
+                 percent(c["orad_change"]), c["verdict"]]
                 for c in comparison["subset"]]
         parts.append(_rows_table(
             ["method", "datasets", "evaluation", "paper mean", "paper 95% CI", "paper vs clean",
@@ -204,8 +201,8 @@ def render(comparison: dict, data: Collected) -> str:
             "## Over the datasets both have: the mean of all runs (the paper's from its appendix rows of exactly "
             "these datasets)"))
     if comparison["table1"]:
-        rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", _percent(c["paper_change"]), _orad_text(c),
-                 _percent(c["orad_change"]), c["verdict"]] for c in comparison["table1"]]
+        rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", percent(c["paper_change"]), _orad_text(c),
+                 percent(c["orad_change"]), c["verdict"]] for c in comparison["table1"]]
         parts.append(_rows_table(["method", "evaluation", "paper IQM", "paper vs clean", "orad IQM [95% CI]",
                                   "orad vs clean", "verdict"], rows, True,
                                  "## Table 1: IQM over walker2d expert, medium-expert and medium-replay"))
