@@ -13,7 +13,8 @@ from scipy.stats import trim_mean
 from orad import paper, report_claims, report_data, stats
 from orad.experiments.spec import TrainJob
 from orad.experiments.store import Store
-from orad.report_claims import FLAT, _direction, _no_gain, combine
+from orad.report_claims import _direction, _no_gain, combine
+from orad.report_data import NO_CHANGE
 
 NINE = paper.text()["datasets"]
 SEEDS = [0, 1, 2]
@@ -84,7 +85,7 @@ def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
     five = {r["comparison"]: r for r in by_number[5]["rows"]}
     assert five["critic defense vs TD3+BC on medium-expert, under attack"]["verdict"] == "reproduced"
     assert five["critic defense vs TD3+BC on expert, under attack"]["verdict"] == "reproduced"  # no gain
-    assert five["critic defense vs TD3+BC on expert, under attack"]["relative"]["high"] < FLAT
+    assert five["critic defense vs TD3+BC on expert, under attack"]["relative"]["high"] < NO_CHANGE
     six = {r["comparison"]: r for r in by_number[6]["rows"]}
     assert six["actor defense vs TD3+BC, clean"]["verdict"] == "reproduced"
     assert six["critic defense vs TD3+BC, clean"]["verdict"] == "not reproduced"  # 10 lower by construction
@@ -94,7 +95,7 @@ def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
         for row in claim["rows"]:
             d, rel = row["difference"], row["relative"]
             if row["expects"] == "no gain":
-                expected = ("not reproduced" if d["low"] > 0 else "reproduced" if rel["high"] < FLAT
+                expected = ("not reproduced" if d["low"] > 0 else "reproduced" if rel["high"] < NO_CHANGE
                             else "inconclusive")
             else:
                 sign = 1 if row["expects"] == "higher" else -1

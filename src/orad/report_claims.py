@@ -33,10 +33,9 @@ A claim is only checked over datasets every method involved has; rows say how ma
 from __future__ import annotations
 
 from orad import paper, stats
-from orad.report_data import (MIN_RUNS, Collected, dataset_type, evaluation_name, percent, pooled_matrix,
-                              protocol_caption, score_matrix)
+from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, dataset_type, evaluation_name, percent,
+                              pooled_matrix, protocol_caption, score_matrix)
 
-FLAT = 0.02  # "does not improve": a gain of under 2% counts as none
 NULL_CLAIM = "no gain"
 
 
@@ -53,7 +52,7 @@ def _direction(difference: stats.Estimate, sense: str) -> str:
 def _no_gain(comparison: stats.Comparison) -> str:
     if comparison.difference.low > 0:
         return "not reproduced"
-    if comparison.relative is not None and comparison.relative.high < FLAT:
+    if comparison.relative is not None and comparison.relative.high < NO_CHANGE:
         return "reproduced"
     return "inconclusive"
 
@@ -222,7 +221,7 @@ def render(checked: dict, data: Collected) -> str:
              f"{paper.PAPER_EPS} pooled (each attack x dataset a task).", "",
              "Rules: 'x lower/higher than y' is reproduced when the CI of x - y lies entirely below/above 0, not "
              "reproduced when entirely on the other side, else inconclusive. 'No gain' is reproduced when the CI "
-             f"of the relative change lies below +{100 * FLAT:.0f}%, not reproduced when the CI of x - y lies "
+             f"of the relative change lies below +{100 * NO_CHANGE:.0f}%, not reproduced when the CI of x - y lies "
              "above 0, else inconclusive. A claim is reproduced when all its rows are, not reproduced when any "
              "row is.", ""]
     for c in checked["claims"]:

@@ -21,10 +21,9 @@ from __future__ import annotations
 import math
 
 from orad import paper
-from orad.report_data import (MIN_RUNS, Collected, _aggregate, _rows_table, evaluation_name, percent,
+from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, evaluation_name, percent,
                               protocol_caption)
 
-FLAT = 0.02  # a change of less than 2% either way counts as no change
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
 
@@ -35,7 +34,7 @@ def _change(value: float, clean: float) -> float | None:
 def _direction(paper_change: float | None, orad_change: float | None) -> str:
     if paper_change is None or orad_change is None:
         return ""
-    sign = lambda c: 0 if abs(c) < FLAT else (1 if c > 0 else -1)  # noqa: E731
+    sign = lambda c: 0 if abs(c) < NO_CHANGE else (1 if c > 0 else -1)  # noqa: E731
     p, o = sign(paper_change), sign(orad_change)
     if p == o:
         return "same direction" if p else "both unchanged"
