@@ -8,8 +8,9 @@
 # writes a consistent copy (SQLite's online backup, safe while the sweep writes) to
 # docs/results/paper-cpu/results.sqlite and then the report made from it, so the committed store and report
 # always belong together (`make check-results`, run by CI, regenerates the report and compares it byte for
-# byte). On a machine without the live store, the sweep starts from the committed copy: finished runs and
-# every stored evaluation are kept, runs that were in flight start again from step 0.
+# byte). On a machine without the live store, the sweep starts from the committed copy: finished runs are kept,
+# runs that were in flight start again from step 0, and their stored evaluations are made again unless they are of
+# the very policy the new training gives (each evaluation names its policy's digest).
 set -u
 cd "$(dirname "$0")/.."
 live=runs/sweeps/paper-cpu/results.sqlite

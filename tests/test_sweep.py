@@ -165,6 +165,43 @@ def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_aga
     assert json.loads(status.stdout)["to_evaluate_again"] == len(keys) == json.loads(status.stdout)["pending"]
 
 
+def test_scores_of_another_policy_are_made_again_never_mixed_with_this_ones(local_store, tmp_path):
+    """A run trained again (on a new machine its run directory is gone, and it trains on that machine's build of
+    the data) must not keep the scores of its first policy: each stored evaluation names the evaluated policy's
+    digest, and before evaluating a run the sweep drops those of another policy, or of none (stores written
+    before digests), and makes them again."""
+    import shutil
+
+    from orad.policy import load_policy
+
+    spec, store = local_store
+    shutil.copytree(store.parent, tmp_path / "sweep")  # the store with its run directories, left as it was
+    store = tmp_path / "sweep" / "results.sqlite"
+    query = "SELECT run_key, attack, eps, policy, normalized_mean, wall_clock_s FROM evals"
+    with sqlite3.connect(store) as db:
+        before = {(k, a, e): (p, score, wall) for k, a, e, p, score, wall in db.execute(query)}
+        keys = sorted(k for (k,) in db.execute("SELECT key FROM runs"))
+    digest = {k: load_policy(tmp_path / "sweep" / "runs" / k).digest for k in keys}
+    assert len(set(digest.values())) == 4 and all(p == digest[k] for (k, _, _), (p, _, _) in before.items())
+
+    first, second = keys[:2]
+    with sqlite3.connect(store) as db:  # as if made of an earlier training's policy, and before digests
+        db.execute("UPDATE evals SET policy='0123456789abcdef', normalized_mean=-1 WHERE run_key=? AND "
+                   "attack='clean'", (first,))
+        db.execute("UPDATE evals SET policy='', normalized_mean=-1 WHERE run_key=? AND attack='random' AND eps=0.05",
+                   (second,))
+        db.execute("UPDATE runs SET status='pending' WHERE key IN (?, ?)", (first, second))
+    done = run_cli("sweep", str(spec), "--store", str(store), "--workers", "2", "--json", timeout=300)
+    assert done.returncode == 0 and json.loads(done.stdout)["done"] == 4, done.stderr
+    with sqlite3.connect(store) as db:
+        after = {(k, a, e): (p, score, wall) for k, a, e, p, score, wall in db.execute(query)}
+    assert after.keys() == before.keys() and all(p == digest[k] for (k, _, _), (p, _, _) in after.items())
+    redone = {(first, "clean", 0.0), (second, "random", 0.05)}
+    for cell in redone:  # made again of the run's own policy: its score again, a new timing
+        assert after[cell][1] == before[cell][1] and after[cell][2] != before[cell][2]
+    assert {c: v for c, v in after.items() if c not in redone} == {c: v for c, v in before.items() if c not in redone}
+
+
 def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_for_bit(local_store, tmp_path):
     pytest.importorskip("ray")
     spec, local = local_store

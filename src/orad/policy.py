@@ -65,6 +65,22 @@ class Policy:
         return (obs - self.obs_mean) / self.obs_std
 
     @functools.cached_property
+    def digest(self) -> str:
+        """What an evaluation evaluated: a hash of the networks' weights and the observation statistics (the
+        same digest is the same policy). A sweep stores it with each evaluation, so that scores of a policy
+        trained again, on another machine's build of the data, are never mixed with the first one's."""
+        import hashlib
+
+        arrays = [*jax.tree.leaves((self.actor_params, self.critic_params)), self.obs_mean, self.obs_std,
+                  self.obs_min, self.obs_max]
+        digest = hashlib.sha256(f"{self.algo.name}:{len(self.seeds)}".encode())
+        for array in arrays:
+            array = np.ascontiguousarray(np.asarray(array))
+            digest.update(f"{array.dtype}{array.shape}".encode())
+            digest.update(array.tobytes())
+        return digest.hexdigest()[:16]
+
+    @functools.cached_property
     def _act_all(self):
         def act_all(params, obs, key):  # params (S, ...), obs (S, B, obs_dim)
             obs = (obs - self.obs_mean) / self.obs_std

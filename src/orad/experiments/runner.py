@@ -74,6 +74,9 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     result = train(train_config(job, spec), out, progress=False, log=lambda _: None, tracking=tracking)
     identity = RunDir.at(out).read_json(RunDir.at(out).run_file)["identity"] if tracking is not None else None
     policy = load_policy(out)
+    # Scores stored by an earlier training of this run (another machine's, whose run directory is gone) are of
+    # another policy: made again, never mixed with this one's.
+    store.drop_evals_of_other_policies(job.key, policy.digest)
     fitted: dict = {}  # auxiliary models (Q_R), fitted on first need and cached in the run directory
     for attack, eps in spec.evaluations:
         protocol = settings.protocol(attack, job.algo)
@@ -89,7 +92,8 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
                               attack_config=AttackConfig(eps=eps, steps=settings.pgd_steps,
                                                          step_size=settings.step_size_at(eps)))
         store.record_eval(job.key, attack, eps, settings.episodes, float(evaluation.returns.mean()),
-                          evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol)
+                          evaluation.normalized.ravel().tolist(), time.perf_counter() - started, protocol,
+                          policy.digest)
         if tracking is not None and tracking.active:
             log_evaluations(tracking, out, [evaluation.summary()], result.steps, identity)
     run = RunDir.at(out)

@@ -13,7 +13,9 @@ report every minute).
            heartbeat (last report of the worker running it) |
            data (JSON: the dataset it trained on: source, transitions, sha256, zoo version when built by orad)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
-           wall_clock_s | protocol (JSON: episodes, PGD steps, step size)  -- one row per (run, attack, eps)
+           wall_clock_s | protocol (JSON: episodes, PGD steps, step size) |
+           policy (digest of the evaluated policy, Policy.digest; '' in stores written before it)
+           -- one row per (run, attack, eps)
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ CREATE TABLE IF NOT EXISTS runs (
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
     return_mean REAL NOT NULL, normalized_mean REAL NOT NULL, normalized TEXT NOT NULL, wall_clock_s REAL,
-    protocol TEXT NOT NULL DEFAULT '',
+    protocol TEXT NOT NULL DEFAULT '', policy TEXT NOT NULL DEFAULT '',
     PRIMARY KEY (run_key, attack, eps)
 );
 """
@@ -91,7 +93,8 @@ class Store:
             self._db.executescript(SCHEMA)
             # stores written by earlier versions: add the columns they lack
             for table, column, kind in (("runs", "curve", "TEXT"), ("runs", "heartbeat", "REAL"), ("runs", "data", "TEXT"),
-                                        ("evals", "protocol", "TEXT NOT NULL DEFAULT ''")):
+                                        ("evals", "protocol", "TEXT NOT NULL DEFAULT ''"),
+                                        ("evals", "policy", "TEXT NOT NULL DEFAULT ''")):
                 if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
                     self._db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {kind}")
         except (sqlite3.DatabaseError, OSError) as err:
@@ -201,13 +204,23 @@ class Store:
             db.execute("UPDATE runs SET status='failed', finished=?, error=? WHERE key=?", (time.time(), error, key))
 
     def record_eval(self, key: str, attack: str, eps: float, episodes: int, return_mean: float,
-                    normalized: list[float], wall_clock_s: float, protocol: str = "") -> None:
+                    normalized: list[float], wall_clock_s: float, protocol: str = "", policy: str = "") -> None:
         """Store one evaluation; `protocol` names how it was made (e.g. PGD steps and step size), so that a
-        spec with other settings evaluates again instead of reusing it."""
+        spec with other settings evaluates again instead of reusing it; `policy` is the evaluated policy's
+        digest (see drop_evals_of_other_policies)."""
         with self._transaction() as db:
-            db.execute("INSERT OR REPLACE INTO evals VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            db.execute("INSERT OR REPLACE INTO evals (run_key, attack, eps, episodes, return_mean, normalized_mean, "
+                       "normalized, wall_clock_s, protocol, policy) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                        (key, attack, eps, episodes, return_mean, sum(normalized) / len(normalized),
-                        json.dumps(normalized), wall_clock_s, protocol))
+                        json.dumps(normalized), wall_clock_s, protocol, policy))
+
+    def drop_evals_of_other_policies(self, key: str, policy: str) -> int:
+        """Delete the evaluations of `key` not made of the policy with digest `policy` (those of an earlier
+        training of the run, e.g. one on another machine whose run directory is gone, and those of a store
+        written before digests, which cannot be told apart); returns how many. Called before a run is
+        evaluated, so every evaluation of a finished run is of one policy."""
+        with self._transaction() as db:
+            return db.execute("DELETE FROM evals WHERE run_key=? AND policy!=?", (key, policy)).rowcount
 
     def reopen_incomplete(self, keys: list[str], wanted) -> int:
         """Mark finished runs among `keys` that lack any wanted (attack, eps, protocol) evaluation as pending
