@@ -43,6 +43,7 @@ bench: $(STAMP) peer-venv
 	$(BIN)/python benchmarks/data_speed.py
 	$(BIN)/python benchmarks/grid_speed.py
 	$(BIN)/python benchmarks/memory.py
+	$(BIN)/python benchmarks/stats_speed.py
 
 # d3rlpy, the PyTorch peer of the benchmarks, in a virtual environment of its own (it pins gymnasium 1.0).
 peer-venv: .venv-d3rlpy/.installed

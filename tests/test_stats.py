@@ -40,12 +40,64 @@ def test_stratified_bootstrap_keeps_each_task_constant_when_runs_agree():
         assert estimate.low == pytest.approx(estimate.value) == pytest.approx(estimate.high)
 
 
+def _rliable_intervals(scores: dict, metrics: tuple, reps: int, seed: int) -> dict:
+    """The reference: rliable's own get_interval_estimates, its per-sample loop, on the same seeded RNG."""
+    from rliable import library as rly
+    from rliable import metrics as rly_metrics
+
+    functions = {"iqm": rly_metrics.aggregate_iqm, "mean": rly_metrics.aggregate_mean,
+                 "median": rly_metrics.aggregate_median}
+    np.random.seed(seed)
+    points, intervals = rly.get_interval_estimates(
+        scores, lambda x: np.array([functions[m](x) for m in metrics]), reps=reps)
+    return {name: {m: stats.Estimate(float(points[name][i]), float(intervals[name][0, i]),
+                                     float(intervals[name][1, i])) for i, m in enumerate(metrics)}
+            for name in scores}
+
+
+@pytest.mark.parametrize("runs, tasks, reps, metrics, ties", [
+    (5, 3, 500, stats.METRICS, False),
+    (4, 14, 600, stats.METRICS, False),
+    (3, 29, 300, stats.METRICS, True),     # tied scores: partition and median must break ties as rliable's do
+    (1, 6, 200, stats.METRICS, False),     # one run: every sample is the data itself
+    (9, 1, 400, ("median", "iqm"), False),  # one task, a subset of metrics in another order
+    (2, 7, 1_000, stats.METRICS, True),    # many chunks of a few samples each
+])
+def test_intervals_are_rliables_to_the_last_bit(runs, tasks, reps, metrics, ties, monkeypatch):
+    rng = np.random.default_rng(runs * 100 + tasks)
+    scores = {name: rng.normal(50, 30, (runs, tasks)) for name in ("a", "b")}  # two methods: one RNG stream
+    if ties:
+        scores = {name: np.round(m / 10) * 10 for name, m in scores.items()}
+    monkeypatch.setattr(stats, "_SAMPLE_CHUNK", 97)  # many small chunks: chunked draws must equal rliable's
+    assert stats.aggregate(scores, metrics=metrics, reps=reps, seed=7) == _rliable_intervals(scores, metrics, reps, 7)
+
+
 def test_probability_of_improvement_orders_methods():
     better, worse = _scores(2, shift=100), _scores(3)  # no overlap at all: every run beats every run
     assert stats.probability_of_improvement(better, worse).value == pytest.approx(1.0)
     assert stats.probability_of_improvement(worse, better).value == pytest.approx(0.0)
     same = stats.probability_of_improvement(worse, worse)
     assert same.value == pytest.approx(0.5) and same.low <= 0.5 <= same.high
+
+
+@pytest.mark.parametrize("runs_x, runs_y, tasks, ties", [
+    (3, 3, 2, False),
+    (4, 2, 3, True),   # runs differ (x's and y's draws interleave with two ranges); ties count half
+    (3, 3, 1, True),   # scores on a 3-step grid: resamples often tie, and x's column often equals y's
+])
+def test_probability_of_improvement_is_rliables_to_the_last_bit(runs_x, runs_y, tasks, ties, monkeypatch):
+    from rliable import library as rly
+    from rliable import metrics as rly_metrics
+
+    rng = np.random.default_rng(runs_x * 10 + tasks)
+    x, y = rng.normal(52, 10, (runs_x, tasks)), rng.normal(50, 10, (runs_y, tasks))
+    if ties:
+        x, y = np.round(x / 10) * 10, np.round(y / 10) * 10
+    monkeypatch.setattr(stats, "_SAMPLE_CHUNK", 50)  # several chunks
+    np.random.seed(5)
+    points, intervals = rly.get_interval_estimates({"pair": (x, y)}, rly_metrics.probability_of_improvement, reps=150)
+    expected = stats.Estimate(float(np.ravel(points["pair"])[0]), *map(float, np.ravel(intervals["pair"])))
+    assert stats.probability_of_improvement(x, y, reps=150, seed=5) == expected
 
 
 def test_performance_profile_falls_with_the_threshold():
@@ -55,6 +107,21 @@ def test_performance_profile_falls_with_the_threshold():
     assert profile[0] == 1.0 and profile[-1] == 0.0 and np.all(np.diff(profile) <= 0)
     assert ci.shape == (2, len(thresholds))
     np.testing.assert_allclose(profile, [(a > t).mean() for t in thresholds])
+
+
+@pytest.mark.parametrize("runs, tasks", [(5, 3), (2, 9), (1, 4)])
+def test_performance_profile_is_rliables_to_the_last_bit(runs, tasks, monkeypatch):
+    from rliable import library as rly
+
+    rng = np.random.default_rng(runs + tasks)
+    scores = {name: np.round(rng.normal(50, 30, (runs, tasks))) for name in ("a", "b")}  # ties at thresholds
+    thresholds = np.linspace(0, 100, 21)
+    monkeypatch.setattr(stats, "_SAMPLE_CHUNK", 500)  # several chunks
+    np.random.seed(2)
+    profiles, cis = rly.create_performance_profile(scores, thresholds, reps=300)
+    ours = stats.performance_profile(scores, thresholds, reps=300, seed=2)
+    for name in scores:
+        assert np.array_equal(ours[name][0], profiles[name]) and np.array_equal(ours[name][1], cis[name])
 
 
 @pytest.mark.parametrize("bad, message", [

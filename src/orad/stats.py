@@ -9,6 +9,9 @@ task (an environment x dataset, possibly under one attack). The aggregates are t
 
 rliable draws its bootstrap samples from numpy's global RNG; every function here seeds it (`seed`), so the
 same scores always give the same intervals.
+
+The intervals are rliable's to the last bit, but computed on stacks of resamples at once instead of rliable's
+per-resample Python loop (see `_resamples`): 60-190x faster, and a report computes thousands of them.
 """
 
 from __future__ import annotations
@@ -57,55 +60,110 @@ def _aggregate_functions():
     return {"iqm": metrics.aggregate_iqm, "mean": metrics.aggregate_mean, "median": metrics.aggregate_median}
 
 
+# rliable's bootstraps, vectorized. rliable (through arch's IIDBootstrap) draws one resample at a time from
+# numpy's global RNG and calls the statistic on it in a Python loop; here the same resamples are drawn by the same
+# calls (np.random.choice(runs, (runs, tasks)) per resample: one call for many resamples draws the same numbers)
+# and each statistic is evaluated on a whole stack of them, in numpy, the same operations in the same order, so
+# every interval is rliable's to the last bit (tests/test_stats.py checks each against rliable itself).
+_SAMPLE_CHUNK = 4_000_000  # numbers resampled at once: bounds memory whatever reps x runs x tasks
+
+
+def _resamples(matrix: np.ndarray, reps: int, width: int = 1):
+    """rliable's stratified resamples of a (runs, tasks) matrix, as stacks (count, runs, tasks): each task's
+    runs drawn with replacement within the task. `width`: numbers a statistic makes per score (bounds a chunk)."""
+    runs, tasks = matrix.shape
+    chunk = max(1, _SAMPLE_CHUNK // (matrix.size * width))
+    for start in range(0, reps, chunk):
+        rows = np.random.choice(runs, (min(chunk, reps - start), runs, tasks), replace=True)
+        yield matrix[rows, np.arange(tasks)]
+
+
+def _iqm_per_sample(samples: np.ndarray) -> np.ndarray:
+    """rliable's IQM (scipy's trim_mean(x, 0.25) of all scores) of each sample: the same partition and the same
+    mean over the same slice, one row per sample."""
+    flat = samples.reshape(samples.shape[0], -1)
+    cut = int(0.25 * flat.shape[1])
+    upper = flat.shape[1] - cut
+    return np.mean(np.partition(flat, (cut, upper - 1), axis=1)[:, cut:upper], axis=1)
+
+
+_PER_SAMPLE = {  # each metric of _aggregate_functions() over a (samples, runs, tasks) stack
+    "iqm": _iqm_per_sample,
+    "mean": lambda samples: np.mean(np.mean(samples, axis=1), axis=1),
+    "median": lambda samples: np.median(np.mean(samples, axis=1), axis=1),
+}
+
+
+def _percentile_intervals(values: np.ndarray, size: float = 0.95) -> np.ndarray:
+    """(2, k) percentile intervals of (reps, k) bootstrap values, cut as arch's conf_int cuts them (its
+    arithmetic for the percentiles, so that they are its floats to the last bit: 2.5000000000000022, not 2.5)."""
+    alpha = (1.0 - size) / 2
+    return np.array([np.percentile(column, [100 * alpha, 100 * (1.0 - alpha)]) for column in values.T]).T
+
+
 def aggregate(scores: Mapping[str, np.ndarray], metrics: Sequence[str] = METRICS, reps: int = 50_000,
               seed: int = 0) -> dict[str, dict[str, Estimate]]:
     """{method: {metric: Estimate}} for (runs, tasks) score matrices, with stratified-bootstrap 95% CIs."""
-    from rliable import library as rly
-
     checked = _check(scores)
     functions = _aggregate_functions()
     unknown = [m for m in metrics if m not in functions]
     if unknown:
         raise ConfigError(f"unknown metric(s) {', '.join(unknown)}; valid: {', '.join(METRICS)}")
-    chosen = [functions[m] for m in metrics]
 
-    def all_metrics(matrix):
-        return np.array([f(matrix) for f in chosen])
-
-    np.random.seed(seed)
-    points, intervals = rly.get_interval_estimates(checked, all_metrics, reps=reps)
-    return {
-        name: {m: Estimate(float(points[name][i]), float(intervals[name][0, i]), float(intervals[name][1, i]))
-               for i, m in enumerate(metrics)}
-        for name in checked
-    }
+    np.random.seed(seed)  # one stream over the methods in order, as rliable's get_interval_estimates draws it
+    result = {}
+    for name, matrix in checked.items():
+        values = np.concatenate([np.stack([_PER_SAMPLE[m](samples) for m in metrics], axis=1)
+                                 for samples in _resamples(matrix, reps)])
+        intervals = _percentile_intervals(values)
+        result[name] = {m: Estimate(float(functions[m](matrix)), float(intervals[0, i]), float(intervals[1, i]))
+                        for i, m in enumerate(metrics)}
+    return result
 
 
 def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 2_000, seed: int = 0) -> Estimate:
     """P(X > Y): the probability that a run of method X beats a run of method Y on a random task (ties count
-    half), averaged over tasks; both (runs, tasks) with the same tasks."""
-    from rliable import library as rly
+    half), averaged over tasks; both (runs, tasks) with the same tasks. The point is rliable's; the interval is
+    rliable's independent stratified bootstrap (x's runs and y's each resampled within tasks, drawn in its
+    order: x, then y, resample after resample)."""
     from rliable import metrics as rly_metrics
 
     checked = _check({"x": x, "y": y})
-    if checked["x"].shape[1] != checked["y"].shape[1]:
+    x, y = checked["x"], checked["y"]
+    if x.shape[1] != y.shape[1]:
         raise ConfigError("probability of improvement needs the same tasks (columns) for both methods")
     np.random.seed(seed)
-    points, intervals = rly.get_interval_estimates({"pair": (checked["x"], checked["y"])},
-                                                   rly_metrics.probability_of_improvement, reps=reps)
-    point, interval = np.ravel(points["pair"]), np.ravel(intervals["pair"])
-    return Estimate(float(point[0]), float(interval[0]), float(interval[1]))
+    drawn = [(np.random.choice(len(x), x.shape, replace=True), np.random.choice(len(y), y.shape, replace=True))
+             for _ in range(reps)]  # x's and y's ranges differ: one call per matrix and resample, in rliable's order
+    tasks = np.arange(x.shape[1])
+    sx, sy = x[np.stack([r for r, _ in drawn]), tasks], y[np.stack([r for _, r in drawn]), tasks]
+    # Per task: the Mann-Whitney U of x over y (pairs with x > y, ties counting half: an exact half-integer, as
+    # scipy's rank sums give it) over runs_x * runs_y; then the mean over tasks. Chunked: the pairs are many.
+    chunk = max(1, _SAMPLE_CHUNK // (len(x) * len(y) * len(tasks)))
+    values = np.concatenate([
+        np.mean(((a[:, :, None] > b[:, None]).sum(axis=(1, 2)) + 0.5 * (a[:, :, None] == b[:, None]).sum(axis=(1, 2)))
+                / (len(x) * len(y)), axis=1)
+        for a, b in ((sx[i:i + chunk], sy[i:i + chunk]) for i in range(0, reps, chunk))])
+    low, high = _percentile_intervals(values[:, None])[:, 0]
+    return Estimate(float(rly_metrics.probability_of_improvement(x, y)), float(low), float(high))
 
 
 def performance_profile(scores: Mapping[str, np.ndarray], thresholds: np.ndarray, reps: int = 2_000,
                         seed: int = 0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{method: (fraction of runs scoring above each threshold, its (2, T) 95% CI)}."""
+    """{method: (fraction of runs scoring above each threshold, its (2, T) 95% CI)}: rliable's score
+    distributions and their stratified-bootstrap intervals."""
     from rliable import library as rly
 
     checked = _check(scores)
-    np.random.seed(seed)
-    profiles, cis = rly.create_performance_profile(checked, np.asarray(thresholds, dtype=np.float64), reps=reps)
-    return {name: (np.asarray(profiles[name]), np.asarray(cis[name])) for name in checked}
+    taus = np.asarray(thresholds, dtype=np.float64)
+    np.random.seed(seed)  # one stream over the methods in order, as rliable draws it
+    result = {}
+    for name, matrix in checked.items():
+        # np.mean(scores > tau) of each resample: an exact count over the same n, so the same float
+        values = np.concatenate([(samples.reshape(len(samples), -1, 1) > taus).sum(axis=1) / matrix.size
+                                 for samples in _resamples(matrix, reps, width=len(taus))])
+        result[name] = (np.asarray(rly.score_distributions(matrix, taus)), _percentile_intervals(values))
+    return result
 
 
 @dataclass(frozen=True)
