@@ -4,7 +4,7 @@ Scores are given per method as a (runs, tasks) matrix of normalized scores: one 
 task (an environment x dataset, possibly under one attack). The aggregates are the paper's:
 
     IQM     mean of the middle 50% of all runs x tasks scores (scipy's trim_mean(x, 0.25) on the flattened matrix)
-    mean, median   of the per-task means (median) / of all scores (mean), as rliable defines them
+    mean, median   the mean and the median of the per-task means (mean over runs), as rliable defines them
     CIs     95% percentile intervals of a stratified bootstrap: runs are resampled within each task
 
 rliable draws its bootstrap samples from numpy's global RNG; every function here seeds it (`seed`), so the
