@@ -132,3 +132,19 @@ def test_performance_profile_is_rliables_to_the_last_bit(runs, tasks, monkeypatc
 def test_bad_scores_are_refused(bad, message):
     with pytest.raises(ConfigError, match=message.replace("(", r"\(").replace(")", r"\)")):
         stats.aggregate(bad, reps=10)
+
+
+@pytest.mark.parametrize("call", [
+    lambda: stats.aggregate({"a": _scores(0)}, reps=0),
+    lambda: stats.probability_of_improvement(_scores(0), _scores(1), reps=2.5),
+    lambda: stats.performance_profile({"a": _scores(0)}, np.linspace(0, 1, 3), reps=-1),
+    lambda: stats.compare_iqm(_scores(0), _scores(1), paired=True, reps=True),
+])
+def test_a_bad_number_of_resamples_is_refused(call):
+    with pytest.raises(ConfigError, match="positive integer"):
+        call()
+
+
+def test_empty_thresholds_are_refused():
+    with pytest.raises(ConfigError, match="non-empty 1-D"):
+        stats.performance_profile({"a": _scores(0)}, np.array([]))

@@ -68,6 +68,12 @@ def _aggregate_functions():
 _SAMPLE_CHUNK = 4_000_000  # numbers resampled at once: bounds memory whatever reps x runs x tasks
 
 
+def _check_reps(reps) -> int:
+    if isinstance(reps, bool) or not isinstance(reps, (int, np.integer)) or reps < 1:
+        raise ConfigError(f"bootstrap resamples (reps) must be a positive integer (got {reps!r})")
+    return int(reps)
+
+
 def _resamples(matrix: np.ndarray, reps: int, width: int = 1):
     """rliable's stratified resamples of a (runs, tasks) matrix, as stacks (count, runs, tasks): each task's
     runs drawn with replacement within the task. `width`: numbers a statistic makes per score (bounds a chunk)."""
@@ -104,7 +110,7 @@ def _percentile_intervals(values: np.ndarray, size: float = 0.95) -> np.ndarray:
 def aggregate(scores: Mapping[str, np.ndarray], metrics: Sequence[str] = METRICS, reps: int = 50_000,
               seed: int = 0) -> dict[str, dict[str, Estimate]]:
     """{method: {metric: Estimate}} for (runs, tasks) score matrices, with stratified-bootstrap 95% CIs."""
-    checked = _check(scores)
+    checked, reps = _check(scores), _check_reps(reps)
     functions = _aggregate_functions()
     unknown = [m for m in metrics if m not in functions]
     if unknown:
@@ -128,7 +134,7 @@ def probability_of_improvement(x: np.ndarray, y: np.ndarray, reps: int = 2_000, 
     order: x, then y, resample after resample)."""
     from rliable import metrics as rly_metrics
 
-    checked = _check({"x": x, "y": y})
+    checked, reps = _check({"x": x, "y": y}), _check_reps(reps)
     x, y = checked["x"], checked["y"]
     if x.shape[1] != y.shape[1]:
         raise ConfigError("probability of improvement needs the same tasks (columns) for both methods")
@@ -154,8 +160,10 @@ def performance_profile(scores: Mapping[str, np.ndarray], thresholds: np.ndarray
     distributions and their stratified-bootstrap intervals."""
     from rliable import library as rly
 
-    checked = _check(scores)
+    checked, reps = _check(scores), _check_reps(reps)
     taus = np.asarray(thresholds, dtype=np.float64)
+    if taus.ndim != 1 or taus.size == 0 or not np.isfinite(taus).all():
+        raise ConfigError(f"thresholds must be a non-empty 1-D array of finite numbers (got shape {taus.shape})")
     np.random.seed(seed)  # one stream over the methods in order, as rliable draws it
     result = {}
     for name, matrix in checked.items():
@@ -185,7 +193,7 @@ def compare_iqm(x: np.ndarray, y: np.ndarray, paired: bool, reps: int = 2_000, s
     own."""
     from scipy.stats import trim_mean
 
-    checked = _check({"x": x, "y": y})
+    checked, reps = _check({"x": x, "y": y}), _check_reps(reps)
     x, y = checked["x"], checked["y"]
     if x.shape[1] != y.shape[1]:
         raise ConfigError("comparing IQMs needs the same tasks (columns) for both")
