@@ -11,7 +11,8 @@ rliable draws its bootstrap samples from numpy's global RNG; every function here
 same scores always give the same intervals.
 
 The intervals are rliable's to the last bit, but computed on stacks of resamples at once instead of rliable's
-per-resample Python loop (see `_resamples`): 60-190x faster, and a report computes thousands of them.
+per-resample Python loop (see `_resamples`): 126-220x faster (benchmarks/stats_speed.py), and a report computes
+thousands of them.
 """
 
 from __future__ import annotations
