@@ -140,6 +140,31 @@ def test_robustness_curves_fall_with_eps_and_the_defense_improves_under_attack(r
     assert improvement["attacked"]["value"] > 0.9 and 0.3 < improvement["clean"]["value"] < 0.7  # equal when clean
 
 
+def test_per_dataset_effects_are_the_iqm_difference_over_the_papers_attacks_with_a_ci_that_decides_the_sign(report):
+    root, jobs, _ = report
+    summary = _summary(root)
+    defended = "TD3+BC + actor defense (actor)"
+    assert summary["improvement_attacks"] == ["random@0.05", "critic@0.05"]  # the paper's four the store has
+    effects = summary["improvement"][defended]["per_dataset"]
+    assert set(effects) == set(DATASETS)
+    for dataset in DATASETS:
+        for label, evals in (("attacked", [("random", 0.05), ("critic", 0.05)]), ("clean", [("clean", 0.0)])):
+            runs = {kind: [j for j in jobs.values() if j.dataset == dataset and j.algo == "td3bc"
+                           and j.defense == kind and j.lam in (0.0, 1.0)] for kind in ("actor", "none")}
+            x, y = (scipy_stats.trim_mean([_score(j, a, e) for j in runs[k] for a, e in evals], 0.25)
+                    for k in ("actor", "none"))
+            e = effects[dataset][label]
+            assert (e["x"], e["y"]) == (pytest.approx(x), pytest.approx(y))
+            d = e["difference"]
+            assert d["value"] == pytest.approx(x - y) and d["low"] <= d["value"] <= d["high"]
+            # the defense keeps 70% (seed 0: 40%) more of the clean score under attack; clean scores are equal
+            assert e["shown"] == ("higher" if label == "attacked" else "no difference shown"), (dataset, label)
+    table = (root / "paper" / "improvement.md").read_text()
+    d = effects["hopper-expert"]["attacked"]["difference"]
+    assert f"| {defended} | TD3+BC | hopper-expert | " in table
+    assert f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}] | higher |" in table
+
+
 def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):
     root, _, _ = report
     cost = _summary(root)["training_cost"]

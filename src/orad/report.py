@@ -25,7 +25,8 @@ Written:
     per_task.md              mean +- std over seeds per dataset and method
     robustness.png           IQM against eps per attack (eps 0 = clean), with CI bands
     profiles.png             performance profiles (fraction of runs above each score), clean and attacked
-    improvement.md           probability that each defense beats its undefended algorithm, clean and attacked
+    improvement.md           probability that each defense beats its undefended algorithm, clean and attacked;
+                             per dataset, the IQM difference defended - undefended with its 95% CI
     training_cost.md / .png  training wall-clock and updates/s per method (hours per 500k steps, the
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
@@ -41,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from orad import fileio, stats
+from orad import fileio, paper, stats
 from orad.errors import ConfigError
 from orad.report_data import (  # noqa: F401 (also re-exported: orad.report is where users look)
-    PAPER_EPS, TITLES, WORST, Collected, _aggregate, _profile_matrices, _rows_table, collect, dataset_type,
-    evaluation_name, method_name, protocol_caption, score_matrix)
+    MIN_RUNS, PAPER_EPS, TITLES, WORST, Collected, _aggregate, _profile_matrices, _rows_table, collect,
+    dataset_type, evaluation_name, method_name, protocol_caption, score_matrix)
 
 
 # Every file a report can write. A figure with nothing to show is not written, so these are removed first: a
@@ -110,6 +111,7 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
                                            "hours_per_500k_std": float(hours.std()),
                                            "wall_clock_s": float(np.mean([r["wall_clock_s"] for r in runs]))}
     summary["improvement"] = _improvements(data, methods, reps)
+    summary["improvement_attacks"] = per_dataset_attacks(data)
     from orad import report_paper
 
     summary["paper_comparison"] = report_paper.compare(data, reps)
@@ -173,8 +175,45 @@ def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
             x = np.concatenate([p[0][:runs] for p in pairs], axis=1)
             y = np.concatenate([p[1][:runs] for p in pairs], axis=1)
             entry[label] = stats.probability_of_improvement(x, y, reps=reps).as_dict()
+        entry["per_dataset"] = _per_dataset_effects(data, m, base, datasets, reps)
         results[m] = entry
     return results
+
+
+def per_dataset_attacks(data: Collected) -> list[str]:
+    """The evaluations pooled as "under attack" per dataset: the paper's four attacks at the table eps, as
+    claims.md pools them (every attack at the table eps where the store has none of the four)."""
+    if data.table_eps is None:  # a store of clean evaluations only
+        return []
+    four = [evaluation_name(a, data.table_eps) for a in paper.PAPER_ATTACKS]
+    return [n for n in four if n in data.attacked_evaluations] or data.attacked_evaluations
+
+
+def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str], reps: int) -> dict:
+    """Per dataset, IQM(defended) - IQM(undefended), clean and under attack (each attack a task), with the
+    95% bootstrap CI of the difference (each method's runs resampled on their own, as claims.md does): the
+    numbers a per-dataset reading needs, where claims.md pools the datasets of a type."""
+    effects = {}
+    for dataset in datasets:
+        entry = {}
+        for label, names in (("clean", ["clean"]), ("attacked", per_dataset_attacks(data))):
+            xs = [score_matrix(data.cells[m], n, [dataset]) for n in names]
+            ys = [score_matrix(data.cells[base], n, [dataset]) for n in names]
+            if not names or any(v is None for v in xs + ys):
+                continue
+            x, y = np.concatenate(xs, axis=1), np.concatenate(ys, axis=1)
+            c = stats.compare_iqm(x, y, paired=False, reps=reps)
+            entry[label] = {"x": c.x, "y": c.y, "difference": c.difference.as_dict(), "runs": [len(x), len(y)],
+                            "shown": _shown(c.difference, min(len(x), len(y)))}
+        effects[dataset] = entry
+    return effects
+
+
+def _shown(difference: stats.Estimate, runs: int) -> str:
+    """What the CI of a difference shows: a sign only where it excludes 0 (and there are runs to resample)."""
+    if runs < MIN_RUNS:
+        return "one run: no CI"
+    return "higher" if difference.low > 0 else "lower" if difference.high < 0 else "no difference shown"
 
 
 def _interval(a: dict | None, metric: str = "iqm", clean: dict | None = None) -> str:
@@ -242,6 +281,27 @@ def _improvement_table(summary: dict) -> str:
         cells = [f"{entry[k]['value']:.2f} [{entry[k]['low']:.2f}, {entry[k]['high']:.2f}]" if k in entry else "-"
                  for k in ("clean", "attacked")]
         lines.append(f"| {m} | {entry['against']} | " + " | ".join(cells) + " |")
+    per_dataset = [(m, d, e) for m, entry in summary["improvement"].items()
+                   for d, e in entry.get("per_dataset", {}).items() if e]
+    if per_dataset:
+        attacks = summary["improvement_attacks"]
+        lines += ["", "## Per dataset: IQM of the defended runs minus the undefended", "",
+                  f"Under attack: {', '.join(attacks)} pooled (each a task), as claims.md pools the paper's four "
+                  "attacks; 95% bootstrap CI of the difference, each method's runs resampled on their own. "
+                  "'higher' / 'lower' only where the CI excludes 0.", "",
+                  "| method | against | dataset | under attack: IQM defended / undefended | difference [95% CI] | "
+                  "shown | clean: IQM defended / undefended | difference [95% CI] | shown |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for m, dataset, e in per_dataset:
+            cells = []
+            for label in ("attacked", "clean"):
+                if label not in e:
+                    cells += ["-", "-", "-"]
+                    continue
+                c, d = e[label], e[label]["difference"]
+                cells += [f"{c['x']:.2f} / {c['y']:.2f}", f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]",
+                          c["shown"]]
+            lines.append(f"| {m} | {summary['improvement'][m]['against']} | {dataset} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
