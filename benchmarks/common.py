@@ -5,7 +5,6 @@ arithmetic limit the rows are set against is machine_limit.py."""
 from __future__ import annotations
 
 import json
-import platform
 import re
 import subprocess
 from pathlib import Path
@@ -30,13 +29,11 @@ def write_section(path: Path, key: str, title: str, body: str) -> None:
 
 
 def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
+    """The CPU in words, with its family and model numbers (orad.machine.cpu): "Intel Xeon" alone names CPUs of
+    very different speeds."""
+    from orad import machine
+
+    return machine.cpu()
 
 
 def measure_d3rlpy(algo: str, steps: int, threads: int = 2) -> dict | None:

@@ -44,7 +44,8 @@ def _fill(path) -> dict[str, TrainJob]:
             score = _score(job, attack, eps)
             store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
         curve = [(500, 10.0, 20.0 + job.seed), (1000, 20.0, _score(job, "clean", 0.0))]
-        store.finish(job.key, 1000 / rate, rate, "nowhere", curve)
+        machine = None if job.seed == 2 else "CPU A (family 6, model 85), 1 of 2 cores"  # seed 2: not recorded
+        store.finish(job.key, 1000 / rate, rate, "nowhere", curve, machine=machine)
     store.close()
     return by_key
 
@@ -170,6 +171,13 @@ def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):
     cost = _summary(root)["training_cost"]
     assert cost["TD3+BC"]["hours_per_500k"] == pytest.approx(500_000 / 300 / 3600)
     assert cost["TD3+BC + actor defense (actor)"]["updates_per_s"] == pytest.approx(300 / 1.3)
+    # per machine: the 6 runs of seeds 0 and 1 on "CPU A", seed 2's 3 recorded nowhere; never pooled unsaid
+    machines = cost["TD3+BC"]["machines"]
+    assert {k: v["runs"] for k, v in machines.items()} == {"CPU A (family 6, model 85), 1 of 2 cores": 6,
+                                                           "not recorded": 3}
+    table = (report[0] / "paper" / "training_cost.md").read_text()
+    assert "| TD3+BC | CPU A (family 6, model 85), 1 of 2 cores | 6 | 300.0 |" in table
+    assert "| TD3+BC | not recorded | 3 | 300.0 |" in table and "Compare methods within one machine" in table
 
 
 def test_a_store_without_finished_runs_or_with_bad_options_is_refused(tmp_path):

@@ -69,6 +69,11 @@ def _kill_midway_then_finish(spec, store, *options: str) -> subprocess.Completed
     with sqlite3.connect(store) as db:
         runs = db.execute("SELECT key, status, run_dir, curve FROM runs").fetchall()
         evals = db.execute("SELECT run_key, attack, eps FROM evals").fetchall()
+        machines = {m for (m,) in db.execute("SELECT machine FROM runs")}
+    from orad import machine
+
+    # where each run trained, for the training-cost table: each worker pinned to one core
+    assert machines == {f"{machine.cpu()}, 1 of {os.cpu_count()} cores"}
     assert len(runs) == 4 and all(status == "done" for _, status, _, _ in runs)
     assert len(evals) == len(set(evals)) == 4 * 2  # clean + random@0.05 for each run, exactly once
     assert {r[0] for r in runs} == {e[0] for e in evals}

@@ -27,6 +27,9 @@ def test_run_directory_holds_metrics_checkpoint_policy_and_result(trained_run):
             assert np.isfinite(row[key])
     result = json.loads(run.result_file.read_text())
     assert result["steps"] == 2000 and result["seeds"] == [0, 1] and result["updates_per_s"] > 0
+    from orad import machine
+
+    assert result["machine"] == machine.describe() and " cores" in result["machine"]  # where it trained
     # The steady rate: the median of the logged chunks' rates, summed over the two seeds.
     chunk_rates = [r["steps_per_s"] for r in rows if r["seed"] == 0]
     assert result["updates_per_s"] == pytest.approx(2 * np.median(chunk_rates))
@@ -84,6 +87,26 @@ def test_rerunning_a_finished_run_reports_it_without_training(trained_run, small
     result = orad.train(config, trained_run, progress=False, log=messages.append)
     assert "already finished" in messages[-1] and result.steps == 2000
     assert RunDir.at(trained_run).result_file.read_bytes() == before
+
+
+def test_a_finished_run_reports_todays_steady_rate_even_if_its_result_file_holds_an_older_one(
+        trained_run, small_dataset_path, tmp_path):
+    """A run finished under the old rule (a mean over the whole loop, pauses counted) keeps that number in its
+    result file; reported again (a sweep reopening it for a new evaluation) it gives the median rule's rate, so
+    the sweep's store is not set back to the stale one (it was, for five paper-cpu runs, on 2026-12-16)."""
+    import shutil
+
+    run_path = tmp_path / "old-rule"
+    shutil.copytree(trained_run, run_path)
+    run = RunDir.at(run_path)
+    stale = {**json.loads(run.result_file.read_text()), "updates_per_s": 17.5}
+    run.result_file.write_text(json.dumps(stale))
+    config = orad.TrainConfig(dataset=str(small_dataset_path), steps=2000, seeds=(0, 1), log_every=500,
+                              checkpoint_every=1000)
+    result = orad.train(config, run_path, progress=False, log=lambda _: None)
+    chunk_rates = [r["steps_per_s"] for r in run.read_metrics() if r["seed"] == 0]
+    assert result.updates_per_s == pytest.approx(2 * np.median(chunk_rates)) and result.updates_per_s != 17.5
+    assert json.loads(run.result_file.read_text()) == stale  # the finished run's files are left as they were
 
 
 def test_a_different_run_in_the_same_directory_is_refused(trained_run, small_dataset_path):

@@ -105,11 +105,10 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
                 for n, v in cell.scores.items()} for d, cell in data.cells[m].items()}
         runs = [r for cell in data.cells[m].values() for r in cell.runs.values() if r["updates_per_s"]]
         if runs:
-            hours = np.array([500_000 / r["updates_per_s"] / 3600 for r in runs])
-            summary["training_cost"][m] = {"runs": len(runs), "updates_per_s": float(np.mean([r["updates_per_s"]
-                                           for r in runs])), "hours_per_500k": float(hours.mean()),
-                                           "hours_per_500k_std": float(hours.std()),
-                                           "wall_clock_s": float(np.mean([r["wall_clock_s"] for r in runs]))}
+            by_machine: dict = {}
+            for r in runs:
+                by_machine.setdefault(r.get("machine") or NOT_RECORDED, []).append(r)
+            summary["training_cost"][m] = {**_cost(runs), "machines": {k: _cost(v) for k, v in by_machine.items()}}
     summary["improvement"] = _improvements(data, methods, reps)
     summary["improvement_attacks"] = per_dataset_attacks(data)
     from orad import report_paper
@@ -139,6 +138,17 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     report_figures.training_cost(summary, out / "training_cost.png", note)
     report_figures.learning_curves(data, out / "learning_curves.png", note)
     return out
+
+
+NOT_RECORDED = "not recorded"  # runs finished before orad recorded the machine (2026-12-18)
+
+
+def _cost(runs: list[dict]) -> dict:
+    """Mean training rate and hours per 500k steps (the paper's unit) of some runs."""
+    hours = np.array([500_000 / r["updates_per_s"] / 3600 for r in runs])
+    return {"runs": len(runs), "updates_per_s": float(np.mean([r["updates_per_s"] for r in runs])),
+            "hours_per_500k": float(hours.mean()), "hours_per_500k_std": float(hours.std()),
+            "wall_clock_s": float(np.mean([r["wall_clock_s"] for r in runs]))}
 
 
 def _significant(value, digits: int = 12):
@@ -306,13 +316,17 @@ def _improvement_table(summary: dict) -> str:
 
 
 def _cost_table(summary: dict) -> str:
-    lines = ["Training cost per method (this machine's runs; the paper: TD3+BC 3.05 h, actor defense 4.55 h, "
-             "critic defense 5.56 h per 500k steps on its GPU). updates/s is each run's steady rate (the median "
-             "of its logged chunks: time the process was stopped is not counted); the wall-clock is the whole "
-             "training loop. " + summary["protocol_caption"], "",
-             "| method | runs | updates/s | hours per 500k steps | mean wall-clock of a run (s) |",
-             "|---|---:|---:|---:|---:|"]
-    for m, c in summary["training_cost"].items():
-        lines.append(f"| {m} | {c['runs']} | {c['updates_per_s']:.1f} | {c['hours_per_500k']:.2f} +- "
-                     f"{c['hours_per_500k_std']:.2f} | {c['wall_clock_s']:.0f} |")
+    machines = {k for c in summary["training_cost"].values() for k in c["machines"]}
+    lines = ["Training cost per method, per machine that trained the runs (the paper: TD3+BC 3.05 h, actor defense "
+             "4.55 h, critic defense 5.56 h per 500k steps on its GPU). updates/s is each run's steady rate (the "
+             "median of its logged chunks: time the process was stopped is not counted); the wall-clock is the "
+             "whole training loop. " + ("Compare methods within one machine: the runs were trained on "
+                                        f"{len(machines)} machines (or machines not recorded). "
+                                        if len(machines) > 1 else "") + summary["protocol_caption"], "",
+             "| method | machine | runs | updates/s | hours per 500k steps | mean wall-clock of a run (s) |",
+             "|---|---|---:|---:|---:|---:|"]
+    for m, entry in summary["training_cost"].items():
+        for where, c in entry["machines"].items():
+            lines.append(f"| {m} | {where} | {c['runs']} | {c['updates_per_s']:.1f} | {c['hours_per_500k']:.2f} +- "
+                         f"{c['hours_per_500k_std']:.2f} | {c['wall_clock_s']:.0f} |")
     return "\n".join(lines) + "\n"

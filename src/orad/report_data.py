@@ -67,7 +67,7 @@ class Cell:
 
     lam: float
     scores: dict  # {evaluation name: {seed: normalized score}}
-    runs: dict = field(default_factory=dict)  # {seed: {"wall_clock_s", "updates_per_s", "steps", "curve"}}
+    runs: dict = field(default_factory=dict)  # {seed: {"wall_clock_s", "updates_per_s", "steps", "curve", "machine"}}
 
 
 @dataclass
@@ -159,7 +159,8 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         cell = by_lam[method][config["dataset"]].setdefault(config["lam"], Cell(config["lam"], {}))
         cell.scores.setdefault(name, {})[config["seed"]] = row["normalized_mean"]
         cell.runs[config["seed"]] = {"wall_clock_s": run["wall_clock_s"], "updates_per_s": run["updates_per_s"],
-                                     "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]")}
+                                     "steps": config["steps"], "curve": json.loads(run.get("curve") or "[]"),
+                                     "machine": run.get("machine")}
     if not by_lam:
         waiting = f" ({len(unfinished)} method x dataset cells still have runs to finish)" if unfinished else ""
         raise ConfigError(f"{store_path}: no method has every run of a dataset finished and evaluated yet{waiting}")

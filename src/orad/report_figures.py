@@ -116,11 +116,19 @@ def training_cost(summary: dict, path: Path, note: str = "") -> None:
         return
     plt = _pyplot()
     methods = list(costs)
-    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(methods), 3.6))
-    ax.bar(range(len(methods)), [costs[m]["hours_per_500k"] for m in methods],
-           yerr=[costs[m]["hours_per_500k_std"] for m in methods], capsize=3, color="tab:gray")
+    machines = list(dict.fromkeys(k for m in methods for k in costs[m]["machines"]))  # one bar colour each
+    width = 0.8 / len(machines)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(methods), 3.6 + 0.25 * len(machines)))
+    for i, where in enumerate(machines):
+        have = [j for j, m in enumerate(methods) if where in costs[m]["machines"]]
+        ax.bar([j - 0.4 + width * (i + 0.5) for j in have],
+               [costs[methods[j]]["machines"][where]["hours_per_500k"] for j in have], width,
+               yerr=[costs[methods[j]]["machines"][where]["hours_per_500k_std"] for j in have], capsize=3,
+               color="tab:gray" if len(machines) == 1 else None, label=where)
+    if len(machines) > 1:  # the speeds of different machines are not one method's spread
+        ax.legend(fontsize=6, loc="upper left")
     ax.set_xticks(range(len(methods)), methods, rotation=25, ha="right", fontsize=7)
-    ax.set_ylabel("hours per 500k steps (one CPU core)")
+    ax.set_ylabel("hours per 500k steps")
     _save(fig, path, note)
 
 

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orad import __version__, checkpoint, faults, fileio, jaxsetup, replay
+from orad import __version__, checkpoint, faults, fileio, jaxsetup, machine, replay
 from orad.algos import ALGORITHMS, Algorithm, get_algorithm
 from orad.data.dataset import Dataset
 from orad.defenses import CONVENTIONS, NO_DEFENSE, Defense, DefenseConfig, make_defense, upgrade_legacy
@@ -72,6 +72,7 @@ class TrainResult:
     updates_per_s: float  # steady-state gradient steps per second summed over seeds (see _steady_rate)
     final_metrics: list[dict]
     resumed_from: int | None  # step this invocation resumed from, if any
+    machine: str | None = None  # where it trained (orad.machine.describe); None for runs finished before 2026-12-18
 
 
 def validate(config: TrainConfig) -> tuple[Algorithm, Any]:
@@ -188,6 +189,9 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     if run.finished:
         result = run.read_json(run.result_file)
         log(f"{run.path}: already finished ({result['steps']} steps); nothing to do")
+        # The rate by today's rule, from the run's own metrics: a run finished under an older rule (before
+        # 2026-12-16, a mean that counted pauses) must not hand a sweep its stale number when it is reopened.
+        result["updates_per_s"] = _steady_rate(run, result["steps"], result["seeds"], result["wall_clock_s"])
         return _result_from_json(run, result, None)
 
     state = init_state(algo, algo_config, config.seeds, dataset.obs_dim, dataset.act_dim)
@@ -426,6 +430,7 @@ def _write_result(run: RunDir, step: int, seeds, elapsed: float, last_metrics: l
         "seeds": list(seeds),
         "wall_clock_s": elapsed,
         "updates_per_s": _steady_rate(run, step, seeds, elapsed),
+        "machine": machine.describe(),
         "final_metrics": last_metrics,
         "orad_version": __version__,
     }
@@ -534,4 +539,5 @@ def _result_from_json(run: RunDir, result: dict, resumed_from) -> TrainResult:
         updates_per_s=float(result["updates_per_s"]),
         final_metrics=list(result["final_metrics"]),
         resumed_from=resumed_from,
+        machine=result.get("machine"),
     )

@@ -99,7 +99,8 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
     run = RunDir.at(out)
     curve = [(row["step"], row["eval_return"], row["eval_normalized"]) for row in run.read_metrics()
              if "eval_normalized" in row]
-    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve, _dataset_record(run, job))
+    store.finish(job.key, result.wall_clock_s, result.updates_per_s, str(out), curve, _dataset_record(run, job),
+                 result.machine)
 
 
 def _dataset_record(run: RunDir, job: TrainJob) -> dict:

@@ -11,7 +11,8 @@ report every minute).
            attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
            curve (JSON [[step, return, normalized score], ...]: the learning curve, when the spec asks for one) |
            heartbeat (last report of the worker running it) |
-           data (JSON: the dataset it trained on: source, transitions, sha256, zoo version when built by orad)
+           data (JSON: the dataset it trained on: source, transitions, sha256, zoo version when built by orad) |
+           machine (where it trained, orad.machine.describe(); NULL for runs finished before it was recorded)
     evals  run_key | attack | eps | episodes | return_mean | normalized_mean | normalized (JSON list) |
            wall_clock_s | protocol (JSON: episodes, PGD steps, step size) |
            policy (digest of the evaluated policy, Policy.digest; '' in stores written before it)
@@ -37,7 +38,8 @@ CREATE TABLE IF NOT EXISTS runs (
     key TEXT PRIMARY KEY, spec TEXT NOT NULL, label TEXT NOT NULL, config TEXT NOT NULL, seed INTEGER NOT NULL,
     status TEXT NOT NULL CHECK (status IN ('pending', 'running', 'done', 'failed')),
     attempts INTEGER NOT NULL DEFAULT 0, worker TEXT, started REAL, finished REAL,
-    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT, heartbeat REAL, data TEXT
+    wall_clock_s REAL, updates_per_s REAL, run_dir TEXT, error TEXT, curve TEXT, heartbeat REAL, data TEXT,
+    machine TEXT
 );
 CREATE TABLE IF NOT EXISTS evals (
     run_key TEXT NOT NULL REFERENCES runs(key), attack TEXT NOT NULL, eps REAL NOT NULL, episodes INTEGER NOT NULL,
@@ -93,6 +95,7 @@ class Store:
             self._db.executescript(SCHEMA)
             # stores written by earlier versions: add the columns they lack
             for table, column, kind in (("runs", "curve", "TEXT"), ("runs", "heartbeat", "REAL"), ("runs", "data", "TEXT"),
+                                        ("runs", "machine", "TEXT"),
                                         ("evals", "protocol", "TEXT NOT NULL DEFAULT ''"),
                                         ("evals", "policy", "TEXT NOT NULL DEFAULT ''")):
                 if column not in {row[1] for row in self._db.execute(f"PRAGMA table_info({table})")}:
@@ -192,12 +195,13 @@ class Store:
                        (time.time(), key, worker or this_worker()))
 
     def finish(self, key: str, wall_clock_s: float, updates_per_s: float, run_dir: str,
-               curve: list[tuple[int, float, float]] | None = None, data: dict | None = None) -> None:
+               curve: list[tuple[int, float, float]] | None = None, data: dict | None = None,
+               machine: str | None = None) -> None:
         with self._transaction() as db:
             db.execute("UPDATE runs SET status='done', finished=?, wall_clock_s=?, updates_per_s=?, run_dir=?, "
-                       "error=NULL, curve=?, data=? WHERE key=?",
+                       "error=NULL, curve=?, data=?, machine=? WHERE key=?",
                        (time.time(), wall_clock_s, updates_per_s, run_dir, json.dumps(curve or []),
-                        json.dumps(data) if data else None, key))
+                        json.dumps(data) if data else None, machine, key))
 
     def fail(self, key: str, error: str) -> None:
         with self._transaction() as db:
