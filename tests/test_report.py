@@ -249,6 +249,9 @@ def test_the_worst_case_column_is_each_runs_lowest_score_over_the_attacks(report
     worst = [min(_score(j, a, 0.1) for a in ("random", "critic")) for j in undefended]
     assert per_task["worst@0.1"]["mean"] == pytest.approx(np.mean(worst))
     assert "worst@0.05" in (root / "paper" / "table1.md").read_text()
+    # the std is numpy's (ddof 0), and the table says so: the paper's appendix std may be the sample one
+    assert per_task["worst@0.1"]["std"] == pytest.approx(np.std(worst)) != pytest.approx(np.std(worst, ddof=1))
+    assert "the std with ddof 0" in (root / "paper" / "per_task.md").read_text()
 
 
 def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):

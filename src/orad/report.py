@@ -267,7 +267,8 @@ def _aggregate_table(summary: dict, data: Collected) -> str:
 
 def _per_task(summary: dict, data: Collected) -> str:
     names = [n for n, _, _ in data.evaluations]
-    lines = ["Mean +- std of normalized scores over seeds, per dataset and method (lambda as selected). "
+    lines = ["Mean +- std of normalized scores over seeds (the std with ddof 0, numpy's default; times "
+             "sqrt(n / (n - 1)) it is the sample std), per dataset and method (lambda as selected). "
              + summary["protocol_caption"], ""]
     for dataset in data.datasets:
         lines += [f"### {dataset}", "", "| method | lambda | " + " | ".join(names) + " |",
