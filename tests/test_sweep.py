@@ -130,6 +130,49 @@ def test_a_local_sweep_killed_midway_then_restarted_ends_with_every_run_exactly_
     assert "\\begin{tabular}" in (tmp_path / "report" / "table1.tex").read_text()
 
 
+def test_status_shows_where_each_running_job_stands_from_its_run_directory(local_store, tmp_path):
+    """`orad sweep --status` on a store whose sweep is running: each running job's phase, read from its run
+    directory (training step, the Q_R fit's chunk, or evaluations stored), without writing anything."""
+    import shutil
+
+    import numpy as np
+
+    from orad import checkpoint
+    from orad.experiments.runner import run_progress
+    from orad.rundir import RunDir
+
+    _, store = local_store
+    copy = tmp_path / "sweep" / "results.sqlite"
+    shutil.copytree(store.parent, copy.parent)
+    with sqlite3.connect(copy) as db:
+        key = db.execute("SELECT key FROM runs ORDER BY key LIMIT 1").fetchone()[0]
+        db.execute("UPDATE runs SET status='running', worker='elsewhere:1' WHERE key=?", (key,))
+        stored = db.execute("SELECT COUNT(*) FROM evals WHERE run_key=?", (key,)).fetchone()[0]
+    status = run_cli("sweep", "--status", "--store", str(copy), "--json")
+    assert status.returncode == 0, status.stderr
+    (running,) = json.loads(status.stdout)["running_runs"]
+    assert running["worker"] == "elsewhere:1" and running["progress"] == f"evaluating: {stored} evaluations stored"
+    text = run_cli("sweep", "--status", "--store", str(copy))
+    assert f"running: {running['label']} (elsewhere:1): evaluating: {stored} evaluations stored" in text.stdout
+
+    folder = copy.parent / "runs" / key
+    with sqlite3.connect(copy) as db:
+        db.row_factory = sqlite3.Row
+        run = dict(db.execute("SELECT * FROM runs WHERE key=?", (key,)).fetchone())
+    partial = folder / "robust_critic" / "qr_test_seed0.partial.msgpack"
+    partial.parent.mkdir(exist_ok=True)
+    checkpoint.save(partial, {"w": np.zeros(2, np.float32)}, {"done": 3, "chunks": 10})
+    assert run_progress(copy, run, stored) == "robust critic's Q_R fit: chunk 3 of 10 done"
+    partial.write_bytes(b"cut short")  # caught while being written
+    assert run_progress(copy, run, stored) == "robust critic's Q_R fit: in progress"
+    shutil.rmtree(partial.parent)
+    last = [r for r in RunDir.at(folder).read_metrics() if "steps_per_s" in r][-1]
+    RunDir.at(folder).result_file.unlink()  # as while it trains
+    assert run_progress(copy, run, 0) == f"training: step {last['step']} of 200 ({last['steps_per_s']:.0f} updates/s)"
+    shutil.rmtree(folder)
+    assert run_progress(copy, run, 0) == "its run directory is not on this machine"
+
+
 def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_again(local_store, small_dataset_path,
                                                                                       tmp_path):
     import shutil

@@ -414,6 +414,7 @@ def _sweep_status(args) -> int:
     """`orad sweep --status`: a store's progress, read-only (safe beside the sweep that writes it)."""
     from orad.errors import ConfigError
     from orad.experiments import spec as spec_module
+    from orad.experiments.runner import run_progress
     from orad.experiments.store import Store
 
     if args.store is None and args.spec is None:
@@ -425,13 +426,18 @@ def _sweep_status(args) -> int:
     store = Store(store_path, read_only=True)
     try:
         with store.snapshot():  # one read transaction: runs and evaluations of the same moment
-            counts, runs, evals = store.counts(), store.runs(), len(store.evals())
+            counts, runs, stored = store.counts(), store.runs(), store.evals()
     finally:
         store.close()
+    evals = len(stored)
+    running = [{"label": r["label"], "worker": r["worker"],
+                "progress": run_progress(store_path, r, sum(e["run_key"] == r["key"] for e in stored))}
+               for r in runs if r["status"] == "running"]
     failed = [r for r in runs if r["status"] == "failed"]
     # a finished run reopened because the spec asks for evaluations it lacks: trained, only evaluations to make
     again = sum(r["status"] in ("pending", "running") and r["finished"] is not None for r in runs)
     summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals, "to_evaluate_again": again,
+               "running_runs": running,
                "failed_runs": [{"label": r["label"], "error": (r["error"] or "").splitlines()[-1:]} for r in failed]}
     if args.json:
         _print_json(summary)
@@ -440,6 +446,8 @@ def _sweep_status(args) -> int:
               f"{counts['pending']} pending, {counts['failed']} failed"
               + (f" ({again} of the runs not done are trained, with only evaluations left)" if again else "")
               + f"; {evals} evaluations stored")
+        for r in running:
+            print(f"  running: {r['label']} ({r['worker']}): {r['progress']}")
         for r in failed:
             print(f"  failed: {r['label']}: {(r['error'] or '').strip().splitlines()[-1:] or ''}")
     return 0
@@ -769,7 +777,8 @@ def _add_sweep_command(commands) -> None:
     sweep.add_argument("spec", nargs="?", default=None,
                        help="a spec file (.toml) or a preset name (paper, paper-cpu, quick, smoke)")
     sweep.add_argument("--status", action="store_true",
-                       help="only print the store's progress (runs done / running / pending / failed, evaluations), "
+                       help="only print the store's progress (runs done / running / pending / failed, evaluations, "
+                       "and where each running job stands: training step, Q_R fit chunk or evaluations), "
                        "read-only: safe while a sweep writes it")
     sweep.add_argument("--store", default=None, help="results store (default: runs/sweeps/NAME/results.sqlite); "
                        "run directories go into runs/ beside it")

@@ -33,6 +33,32 @@ def runs_dir(store_path: Path) -> Path:
     return Path(store_path).parent / "runs"
 
 
+def run_progress(store_path: Path, run: dict, evaluations: int) -> str:
+    """Where a running job stands, read from its run directory (read-only, beside the worker writing it):
+    'training: step 35000 of 100000 (44 updates/s)', 'robust critic's Q_R fit: chunk 6 of 10', or
+    'evaluating: 5 evaluations stored'. A run directory on another host (a Ray cluster's) is not read here."""
+    from orad import checkpoint
+    from orad.errors import RunDirError
+
+    folder = runs_dir(store_path) / run["key"]
+    if not folder.is_dir():
+        return "its run directory is not on this machine"
+    rundir = RunDir.at(folder)
+    if not rundir.result_file.is_file():
+        rows = [r for r in rundir.read_metrics() if "steps_per_s" in r]
+        steps = json.loads(run["config"]).get("steps")
+        if not rows:
+            return f"training: starting (compiling, or resuming from its checkpoint) of {steps} steps"
+        return f"training: step {rows[-1]['step']} of {steps} ({rows[-1]['steps_per_s']:.0f} updates/s)"
+    for partial in sorted((folder / "robust_critic").glob("*.partial.msgpack")):
+        try:
+            meta = checkpoint.read_meta(partial)
+            return f"robust critic's Q_R fit: chunk {meta['done']} of {meta['chunks']} done"
+        except (RunDirError, KeyError, OSError):  # being written at this moment, or left damaged
+            return "robust critic's Q_R fit: in progress"
+    return f"evaluating: {evaluations} evaluations stored"
+
+
 def train_config(job: TrainJob, spec: ExperimentSpec):
     """The TrainConfig of a sweep job: one seed, a checkpoint every 10 compiled calls, the spec's curve."""
     from orad.defenses import DefenseConfig
