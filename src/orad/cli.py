@@ -414,6 +414,8 @@ def _sweep_status(args) -> int:
     """`orad sweep --status`: a store's progress, read-only (safe beside the sweep that writes it)."""
     from orad.errors import ConfigError
     from orad.experiments import spec as spec_module
+    from collections import Counter
+
     from orad.experiments.runner import run_progress
     from orad.experiments.store import Store
 
@@ -429,9 +431,8 @@ def _sweep_status(args) -> int:
             counts, runs, stored = store.counts(), store.runs(), store.evals()
     finally:
         store.close()
-    evals = len(stored)
-    running = [{"label": r["label"], "worker": r["worker"],
-                "progress": run_progress(store_path, r, sum(e["run_key"] == r["key"] for e in stored))}
+    evals, per_run = len(stored), Counter(e["run_key"] for e in stored)
+    running = [{"label": r["label"], "worker": r["worker"], "progress": run_progress(store_path, r, per_run[r["key"]])}
                for r in runs if r["status"] == "running"]
     failed = [r for r in runs if r["status"] == "failed"]
     # a finished run reopened because the spec asks for evaluations it lacks: trained, only evaluations to make

@@ -109,8 +109,8 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
             for r in runs:
                 by_machine.setdefault(r.get("machine") or NOT_RECORDED, []).append(r)
             summary["training_cost"][m] = {**_cost(runs), "machines": {k: _cost(v) for k, v in by_machine.items()}}
-    summary["improvement"] = _improvements(data, methods, reps)
     summary["improvement_attacks"] = per_dataset_attacks(data)
+    summary["improvement"] = _improvements(data, methods, summary["improvement_attacks"], reps)
     from orad import report_paper
 
     summary["paper_comparison"] = report_paper.compare(data, reps)
@@ -164,7 +164,7 @@ def _significant(value, digits: int = 12):
     return value
 
 
-def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
+def _improvements(data: Collected, methods: list[str], attacks: list[str], reps: int) -> dict:
     """P(defended > undefended) per defended method, on the datasets both have: clean, and under attack
     (every attack at the table eps as a task of its own)."""
     results = {}
@@ -185,7 +185,7 @@ def _improvements(data: Collected, methods: list[str], reps: int) -> dict:
             x = np.concatenate([p[0][:runs] for p in pairs], axis=1)
             y = np.concatenate([p[1][:runs] for p in pairs], axis=1)
             entry[label] = stats.probability_of_improvement(x, y, reps=reps).as_dict()
-        entry["per_dataset"] = _per_dataset_effects(data, m, base, datasets, reps)
+        entry["per_dataset"] = _per_dataset_effects(data, m, base, datasets, attacks, reps)
         results[m] = entry
     return results
 
@@ -199,14 +199,15 @@ def per_dataset_attacks(data: Collected) -> list[str]:
     return [n for n in four if n in data.attacked_evaluations] or data.attacked_evaluations
 
 
-def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str], reps: int) -> dict:
-    """Per dataset, IQM(defended) - IQM(undefended), clean and under attack (each attack a task), with the
+def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str], attacks: list[str],
+                         reps: int) -> dict:
+    """Per dataset, IQM(defended) - IQM(undefended), clean and under `attacks` (each a task), with the
     95% bootstrap CI of the difference (each method's runs resampled on their own, as claims.md does): the
     numbers a per-dataset reading needs, where claims.md pools the datasets of a type."""
     effects = {}
     for dataset in datasets:
         entry = {}
-        for label, names in (("clean", ["clean"]), ("attacked", per_dataset_attacks(data))):
+        for label, names in (("clean", ["clean"]), ("attacked", attacks)):
             xs = [score_matrix(data.cells[m], n, [dataset]) for n in names]
             ys = [score_matrix(data.cells[base], n, [dataset]) for n in names]
             if not names or any(v is None for v in xs + ys):

@@ -189,9 +189,6 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     if run.finished:
         result = run.read_json(run.result_file)
         log(f"{run.path}: already finished ({result['steps']} steps); nothing to do")
-        # The rate by today's rule, from the run's own metrics: a run finished under an older rule (before
-        # 2026-12-16, a mean that counted pauses) must not hand a sweep its stale number when it is reopened.
-        result["updates_per_s"] = _steady_rate(run, result["steps"], result["seeds"], result["wall_clock_s"])
         return _result_from_json(run, result, None)
 
     state = init_state(algo, algo_config, config.seeds, dataset.obs_dim, dataset.act_dim)
@@ -531,12 +528,15 @@ def _jsonable(obj) -> dict:
 
 
 def _result_from_json(run: RunDir, result: dict, resumed_from) -> TrainResult:
+    """A run's result file as a TrainResult. The rate is recomputed by today's rule from the run's own metrics:
+    a run finished under an older rule (before 2026-12-16, a mean that counted pauses) keeps that number in its
+    file, and must not hand it to a sweep that reopens the run."""
     return TrainResult(
         run_dir=run.path,
         steps=int(result["steps"]),
         seeds=tuple(result["seeds"]),
         wall_clock_s=float(result["wall_clock_s"]),
-        updates_per_s=float(result["updates_per_s"]),
+        updates_per_s=_steady_rate(run, int(result["steps"]), result["seeds"], float(result["wall_clock_s"])),
         final_metrics=list(result["final_metrics"]),
         resumed_from=resumed_from,
         machine=result.get("machine"),
