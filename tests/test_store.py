@@ -103,6 +103,24 @@ def test_a_remote_workers_job_is_handed_out_again_only_when_its_heartbeat_is_sta
     assert store.claim().key == key  # silent for longer than STALE_S: taken for dead
 
 
+def test_a_claim_from_another_boot_of_a_same_named_host_is_judged_by_its_heartbeat(tmp_path):
+    """A store committed on one lent machine and resumed on the next: both are called the same, and the old claim's
+    pid may be alive here by chance (here: this very process's pid); the claim must still be handed out again."""
+    import os
+    import socket
+    import sqlite3
+
+    from orad.experiments.store import STALE_S
+
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs[:1]))
+    key = store.claim().key
+    old_claim = f"{socket.gethostname()}:{os.getpid()}"  # as written before boot ids, or by a machine of that name
+    with sqlite3.connect(tmp_path / "results.sqlite") as db:
+        db.execute("UPDATE runs SET worker=?, started=?, heartbeat=?", (old_claim, *(time.time() - 2 * STALE_S,) * 2))
+    assert store.claim().key == key
+
+
 def test_evaluations_are_recorded_once_per_attack_and_eps(tmp_path):
     store = Store(tmp_path / "results.sqlite")
     store.add_jobs("t", list(SPEC.jobs[:1]))

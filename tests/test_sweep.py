@@ -139,6 +139,7 @@ def test_status_shows_where_each_running_job_stands_from_its_run_directory(local
 
     from orad import checkpoint
     from orad.experiments.runner import run_progress
+    from orad.experiments.store import this_worker
     from orad.rundir import RunDir
 
     _, store = local_store
@@ -146,7 +147,7 @@ def test_status_shows_where_each_running_job_stands_from_its_run_directory(local
     shutil.copytree(store.parent, copy.parent)
     with sqlite3.connect(copy) as db:
         key = db.execute("SELECT key FROM runs ORDER BY key LIMIT 1").fetchone()[0]
-        db.execute("UPDATE runs SET status='running', worker='elsewhere:1' WHERE key=?", (key,))
+        db.execute("UPDATE runs SET status='running', worker='elsewhere:1', heartbeat=? WHERE key=?", (time.time(), key))
         stored = db.execute("SELECT COUNT(*) FROM evals WHERE run_key=?", (key,)).fetchone()[0]
     status = run_cli("sweep", "--status", "--store", str(copy), "--json")
     assert status.returncode == 0, status.stderr
@@ -170,7 +171,12 @@ def test_status_shows_where_each_running_job_stands_from_its_run_directory(local
     RunDir.at(folder).result_file.unlink()  # as while it trains
     assert run_progress(copy, run, 0) == f"training: step {last['step']} of 200 ({last['steps_per_s']:.0f} updates/s)"
     shutil.rmtree(folder)
-    assert run_progress(copy, run, 0) == "its run directory is not on this machine"
+    now = time.time()
+    assert run_progress(copy, {**run, "heartbeat": now}, 0) == "its run directory is on its worker's machine"
+    assert run_progress(copy, {**run, "started": now - 3600, "heartbeat": now - 3600},
+                        0) == "its worker is gone: the sweep hands the run out again"
+    here = {**run, "worker": this_worker(), "started": now - 3600, "heartbeat": now - 3600}
+    assert run_progress(copy, here, 0) == "preparing: no run directory yet (its dataset is being built or loaded)"
 
 
 def test_another_q_r_fit_in_the_spec_evaluates_only_the_robust_critic_attack_again(local_store, small_dataset_path,

@@ -36,13 +36,20 @@ def runs_dir(store_path: Path) -> Path:
 def run_progress(store_path: Path, run: dict, evaluations: int) -> str:
     """Where a running job stands, read from its run directory (read-only, beside the worker writing it):
     'training: step 35000 of 100000 (44 updates/s)', 'robust critic's Q_R fit: chunk 6 of 10', or
-    'evaluating: 5 evaluations stored'. A run directory on another host (a Ray cluster's) is not read here."""
+    'evaluating: 5 evaluations stored'. A run directory on another host (a Ray cluster's) is not read here;
+    without a run directory it says whether the job is being prepared here, runs elsewhere, or lost its worker."""
     from orad import checkpoint
     from orad.errors import RunDirError
 
+    from orad.experiments.store import _alive, this_host
+
     folder = runs_dir(store_path) / run["key"]
+    if not _alive(run.get("worker"), max(run.get("started") or 0, run.get("heartbeat") or 0) or None):
+        return "its worker is gone: the sweep hands the run out again"
     if not folder.is_dir():
-        return "its run directory is not on this machine"
+        if (run.get("worker") or "").rsplit(":", 1)[0] == this_host():
+            return "preparing: no run directory yet (its dataset is being built or loaded)"
+        return "its run directory is on its worker's machine"
     rundir = RunDir.at(folder)
     if not rundir.result_file.is_file():
         rows = [r for r in rundir.read_metrics() if "steps_per_s" in r]

@@ -4,8 +4,8 @@ Crash safety comes from SQLite's transactions: a row changes state only inside a
 runner killed at any moment leaves every row either as it was or fully updated. Workers claim jobs with
 `BEGIN IMMEDIATE` (one writer at a time), so two runners on one store never take the same job; a job whose
 worker died is handed out again, and its training resumes from its own checkpoint. "Died" means: on this
-host, its process is gone; on another host (a Ray cluster), it has not reported for STALE_S seconds (workers
-report every minute).
+host (this boot of it), its process is gone; on another host (a Ray cluster, or the machine a committed store
+came from), it has not reported for STALE_S seconds (workers report every minute).
 
     runs   key (the job's hash) | spec | label | config (JSON) | seed | status pending/running/done/failed |
            attempts | worker | started | finished | wall_clock_s | updates_per_s | run_dir | error |
@@ -50,8 +50,19 @@ CREATE TABLE IF NOT EXISTS evals (
 """
 
 
+def this_host() -> str:
+    """This machine's name in the store: its hostname and boot id. Machines lent to successive sessions share a
+    hostname, and a store committed on one and resumed on the next would otherwise take an old claim's pid,
+    alive by chance on the new machine, for its worker; another boot's claim is judged by its heartbeat instead."""
+    try:
+        boot = Path("/proc/sys/kernel/random/boot_id").read_text().strip().replace("-", "")[:8]
+    except OSError:  # not Linux: the hostname alone
+        return socket.gethostname()
+    return f"{socket.gethostname()}@{boot}"
+
+
 def this_worker() -> str:
-    return f"{socket.gethostname()}:{os.getpid()}"
+    return f"{this_host()}:{os.getpid()}"
 
 
 STALE_S = 300.0  # a worker on another host that has not reported for this long is taken for dead
@@ -63,7 +74,7 @@ def _alive(worker: str | None, last_seen: float | None) -> bool:
     if not worker or ":" not in worker:
         return False
     host, pid = worker.rsplit(":", 1)
-    if host != socket.gethostname():
+    if host != this_host():
         return last_seen is not None and time.time() - last_seen < STALE_S
     try:
         os.kill(int(pid), 0)
