@@ -45,4 +45,8 @@ cores=${1:-1}
 case "$cores" in ''|*[!0-9]*) echo "usage: bash benchmarks/paper_cpu.sh [CORES | publish]" >&2; exit 2;; esac
 if [ ! -f "$live" ] && [ -f "$copy" ]; then cp "$copy" "$live"; echo "live store started from $copy"; fi
 last=$(( $(nproc) - 1 )); first=$(( last - cores + 1 ))
-exec taskset -c "$first-$last" .venv/bin/orad sweep paper-cpu --workers "$cores" --store "$live"
+# The order (it changes no number): the halfcheetah-expert actor-defense cell, started 2026-12-18, then every
+# TD3+BC run on walker2d (the paper's Table 1 and the lambda panel), then the rest in the preset's order.
+exec taskset -c "$first-$last" .venv/bin/orad sweep paper-cpu --workers "$cores" --store "$live" \
+  --first 'td3bc+actor*/halfcheetah-expert/*' --first 'td3bc*/walker2d-*'
+

@@ -64,6 +64,15 @@ def test_two_workers_on_one_store_never_take_the_same_job(tmp_path):
     assert Store(path).counts()["done"] == 20
 
 
+def test_jobs_given_first_are_claimed_before_the_others_and_the_rest_in_added_order(tmp_path):
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("t", list(SPEC.jobs))
+    keys = [job.key for job in SPEC.jobs]
+    first = frozenset(keys[-2:])
+    taken = [store.claim_group(worker="w:1", first=first)[0].key for _ in range(4)]
+    assert taken == keys[-2:] + keys[:2]
+
+
 def test_a_killed_workers_job_is_handed_out_again(tmp_path):
     path = tmp_path / "results.sqlite"
     store = Store(path)

@@ -317,6 +317,13 @@ def test_a_malformed_spec_exits_2_with_a_clear_message(tmp_path):
     assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
 
 
+def test_a_first_pattern_that_matches_no_run_is_refused_before_the_store_is_made(tmp_path):
+    done = run_cli("sweep", "smoke", "--first", "td3bc*/walker2d-*", "--store", str(tmp_path / "s.sqlite"))
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert "--first 'td3bc*/walker2d-*' matches no run of spec smoke" in done.stderr
+    assert not (tmp_path / "s.sqlite").exists()
+
+
 def test_a_q_r_budget_the_episodes_cannot_hold_is_refused_before_anything_trains(tmp_path):
     """The authors' 100k examination transitions with orad's 10 examination episodes of at most 1000 steps:
     refused when the sweep starts (not after every run's training), and the store is left without jobs."""

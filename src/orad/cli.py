@@ -401,7 +401,7 @@ def cmd_sweep(args) -> int:
     store = Path(args.store) if args.store else Path("runs") / "sweeps" / spec.name / "results.sqlite"
     tracking = _tracking_from_args(args, group=spec.name)
     counts = run_sweep(spec, store, workers=args.workers, log=_log(args), backend=args.backend, address=args.address,
-                       vmap=args.vmap, tracking=tracking)
+                       vmap=args.vmap, tracking=tracking, first=tuple(args.first))
     if args.json:
         _print_json({"spec": spec.name, "store": str(store), **counts})
     else:
@@ -772,7 +772,8 @@ def _add_sweep_command(commands) -> None:
         "SQLite results store. Killing the sweep loses at most the runs in flight; the same command again "
         "resumes and skips finished runs.",
         epilog="examples:\n  orad sweep smoke\n  orad sweep my_grid.toml --store runs/grid/results.sqlite --workers 2\n"
-        "  orad sweep paper --workers 1 --vmap 25      # on one GPU: seeds x lambdas as 25-wide programs",
+        "  orad sweep paper --workers 1 --vmap 25      # on one GPU: seeds x lambdas as 25-wide programs\n"
+        "  orad sweep paper-cpu --first 'td3bc*/walker2d-*'   # the TD3+BC walker2d runs (Table 1's) first",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sweep.add_argument("spec", nargs="?", default=None,
@@ -792,6 +793,10 @@ def _add_sweep_command(commands) -> None:
                        help="train up to N runs that differ only in seed and lambda as one vmapped program, then "
                        "evaluate each (the GPU path: a wide program fills the device; on a CPU it is not faster). "
                        "Numbers equal separate runs' up to float rounding (default: 1, every run alone)")
+    sweep.add_argument("--first", action="append", default=[], metavar="PATTERN",
+                       help="run the runs whose labels match PATTERN (fnmatch; labels look like "
+                       "td3bc+actor(actor,1)/walker2d-expert/seed0) before all others; repeatable. Changes the "
+                       "order only, never a number (default: the spec's order)")
     _add_tracking_options(sweep)
     sweep.add_argument("--json", action="store_true", help="print the final counts as JSON")
     sweep.add_argument("--quiet", action="store_true", help="no progress lines on stderr")

@@ -198,7 +198,8 @@ def check_same_zoo(store: Store, datasets: set[str]) -> None:
                 "keep this one for its reports")
 
 
-def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1, tracking=None) -> None:
+def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 1, tracking=None,
+            first: frozenset[str] = frozenset()) -> None:
     """One worker process: pinned to `cpu`, single-threaded XLA, claims jobs until none is left."""
     _die_with_parent()
     if cpu is not None:
@@ -207,15 +208,16 @@ def _worker(spec: ExperimentSpec, store_path: str, cpu: int | None, vmap: int = 
             os.sched_setaffinity(0, {cpu})
         except (AttributeError, OSError):
             pass  # not Linux, or the CPU is not ours: run unpinned
-    _worker_loop(spec, store_path, vmap, tracking)
+    _worker_loop(spec, store_path, vmap, tracking, first)
 
 
-def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1, tracking=None) -> None:
+def _worker_loop(spec: ExperimentSpec, store_path: str, vmap: int = 1, tracking=None,
+                 first: frozenset[str] = frozenset()) -> None:
     """Claim jobs from the store and run them until none is left (the loop of every backend's workers). With
     `vmap` > 1 a worker claims up to that many jobs that differ only in seed and lambda, trains them as one
-    vmapped program, then evaluates each."""
+    vmapped program, then evaluates each. Jobs whose keys are in `first` are claimed before the others."""
     store = Store(store_path)
-    while jobs := store.claim_group(width=vmap):
+    while jobs := store.claim_group(width=vmap, first=first):
         beating = [_heartbeat(store_path, job.key) for job in jobs]
         try:
             if len(jobs) > 1:
@@ -277,7 +279,8 @@ def _progress_line(counts: dict, started: float, done_at_start: int, total: int)
             f"{counts['pending']} pending, {(time.time() - started) / 60:.1f} min elapsed{eta}")
 
 
-def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1, tracking=None) -> None:
+def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1, tracking=None,
+                first: frozenset[str] = frozenset()) -> None:
     """A Ray task: pinned like a local worker (to core `index` of its node), so that XLA partitions its work
     the same way and both backends compute the same numbers."""
     os.environ["XLA_FLAGS"] = SINGLE_THREAD_XLA
@@ -286,7 +289,7 @@ def _ray_worker(spec: ExperimentSpec, store_path: str, index: int, vmap: int = 1
         os.sched_setaffinity(0, {cpus[index % len(cpus)]})
     except (AttributeError, OSError):
         pass
-    _worker_loop(spec, store_path, vmap, tracking)
+    _worker_loop(spec, store_path, vmap, tracking, first)
 
 
 def _start_ray(workers: int, address: str | None, log):
@@ -308,12 +311,28 @@ def _start_ray(workers: int, address: str | None, log):
     return ray, remote
 
 
-def _datasets_with_work(spec: ExperimentSpec, store: Store) -> list[str]:
+def first_keys(spec: ExperimentSpec, patterns: tuple[str, ...]) -> frozenset[str]:
+    """The keys of the spec's jobs whose labels ('td3bc+actor(actor,1)/walker2d-expert/seed0') match one of the
+    fnmatch `patterns`; a pattern that matches no job is refused (a typo would silently change nothing)."""
+    from fnmatch import fnmatchcase
+
+    from orad.errors import ConfigError
+
+    for pattern in patterns:
+        if not any(fnmatchcase(job.label, pattern) for job in spec.jobs):
+            raise ConfigError(f"--first {pattern!r} matches no run of spec {spec.name} (labels look like "
+                              f"{spec.jobs[0].label!r}; * matches anything, so 'td3bc*/walker2d-*' matches every "
+                              "TD3+BC run on walker2d)")
+    return frozenset(j.key for j in spec.jobs if any(fnmatchcase(j.label, p) for p in patterns))
+
+
+def _datasets_with_work(spec: ExperimentSpec, store: Store, first: frozenset[str] = frozenset()) -> list[str]:
     """The named datasets of the spec's jobs still pending or in flight, in the order the workers reach them."""
     from orad.data.registry import BUILDERS
 
     status = {run["key"]: run["status"] for run in store.runs()}
-    return [d for d in dict.fromkeys(j.dataset for j in spec.jobs if status.get(j.key) in ("pending", "running"))
+    jobs = sorted(spec.jobs, key=lambda j: j.key not in first)
+    return [d for d in dict.fromkeys(j.dataset for j in jobs if status.get(j.key) in ("pending", "running"))
             if d in BUILDERS]  # a path is read by each worker as it is
 
 
@@ -330,10 +349,12 @@ def _check_buildable(names: list[str]) -> None:
 
 def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int | None = None,
               log=print, poll_s: float = 2.0, backend: str = "local", address: str | None = None,
-              vmap: int = 1, tracking=None) -> dict[str, int]:
+              vmap: int = 1, tracking=None, first: tuple[str, ...] = ()) -> dict[str, int]:
     """Run (or resume) `spec` into the store at `store_path` with `workers` local processes or Ray tasks; with
     `vmap` > 1 each worker trains up to that many runs that differ only in seed and lambda as one program.
-    `tracking` (orad.tracking.TrackingConfig; its group is the spec's name) logs every run to its trackers."""
+    `tracking` (orad.tracking.TrackingConfig; its group is the spec's name) logs every run to its trackers.
+    `first`: label patterns (fnmatch, e.g. 'td3bc*/walker2d-*'); the runs they match are taken before the others
+    (the order changes no number: each run's result depends on its own seed only)."""
     from orad.errors import ConfigError
 
     if backend not in ("local", "ray"):
@@ -341,6 +362,7 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
     if not isinstance(vmap, int) or isinstance(vmap, bool) or vmap < 1:
         raise ConfigError(f"--vmap must be a positive integer (got {vmap!r})")
     check_auxiliaries(spec)
+    ahead = first_keys(spec, first)
     store_path = Path(store_path)
     store = Store(store_path)
     check_same_zoo(store, {job.dataset for job in spec.jobs})
@@ -354,12 +376,14 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         f"({added} new, {total - added} already there" + (f", {reopened} to evaluate again" if reopened else "") + ")")
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
     workers = workers or len(cpus)
-    _check_buildable(_datasets_with_work(spec, store))
+    if first:
+        log(f"sweep: {len(ahead)} runs matching {', '.join(first)} go first")
+    _check_buildable(_datasets_with_work(spec, store, ahead))
     started, done_at_start = time.time(), store.counts()["done"]
     if backend == "ray":
         ray, remote = _start_ray(workers, address, log)
         try:
-            pending = [remote.remote(spec, str(store_path), i, vmap, tracking) for i in range(workers)]
+            pending = [remote.remote(spec, str(store_path), i, vmap, tracking, ahead) for i in range(workers)]
 
             def running() -> bool:
                 nonlocal pending
@@ -370,8 +394,8 @@ def run_sweep(spec: ExperimentSpec, store_path: str | os.PathLike, workers: int 
         finally:
             ray.shutdown()
     context = multiprocessing.get_context("spawn")  # fresh interpreters: XLA flags apply before JAX loads
-    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)], vmap, tracking),
-                                 daemon=True) for i in range(workers)]
+    processes = [context.Process(target=_worker, args=(spec, str(store_path), cpus[i % len(cpus)], vmap, tracking,
+                                                       ahead), daemon=True) for i in range(workers)]
     for process in processes:
         process.start()
     try:

@@ -175,13 +175,16 @@ class Store:
         jobs = self.claim_group(worker, keys, width=1)
         return jobs[0] if jobs else None
 
-    def claim_group(self, worker: str | None = None, keys: list[str] | None = None, width: int = 1) -> list[TrainJob]:
+    def claim_group(self, worker: str | None = None, keys: list[str] | None = None, width: int = 1,
+                    first: frozenset[str] = frozenset()) -> list[TrainJob]:
         """Like `claim`, for up to `width` jobs that differ only in seed and lambda (they can train as one
-        vmapped program): the first claimable job and its first claimable mates, in one transaction."""
+        vmapped program): the first claimable job and its first claimable mates, in one transaction. Jobs are
+        taken in the order they were added, those whose keys are in `first` before all others."""
         worker = worker or this_worker()
         with self._transaction() as db:
             rows = db.execute("SELECT key, config, status, worker, MAX(COALESCE(started, 0), COALESCE(heartbeat, 0)) "
                               "AS seen FROM runs WHERE status IN ('pending', 'running') ORDER BY rowid").fetchall()
+            rows.sort(key=lambda row: row["key"] not in first)  # stable: the added order within each part
             claimed: list[TrainJob] = []
             for row in rows:
                 if keys is not None and row["key"] not in keys:
