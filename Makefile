@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml requirements.lock
 
 # The main job on the embedded default, the `smoke` preset end to end: build hopper-medium-replay from the
 # committed zoo (D4RL protocol on Hopper-v5), train TD3+BC without and with each defense (2 seeds, 10k steps,
-# one pinned worker per core), attack every run (random, critic, actor at eps 0.05 and 0.1), then write the
+# one pinned worker per core), attack every run (random, critic, actor at eps 0.05, 0.1 and 0.2), then write the
 # report. Resumable: run it again after an interruption and it skips what is done.
 DEMO := runs/demo
 demo: $(STAMP)
