@@ -275,11 +275,24 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     assert "same direction" in walker["verdict"]
     # The paper's own 95% CI of its 5-seed mean: 67.27 +- t(0.975, 4) 8.77 / sqrt(5), t(0.975, 4) = 2.7764451.
     assert walker["paper_ci"] == pytest.approx([67.27 - 2.7764451 * 8.77 / 5 ** 0.5, 67.27 + 2.7764451 * 8.77 / 5 ** 0.5])
-    for cell in comparison["per_dataset"] + comparison["subset"]:  # the overlap verdict is the two intervals shown
-        (low, high), orad = cell["paper_ci"], cell["orad"]
-        expected = "CIs overlap" if low <= orad["high"] and orad["low"] <= high else "CIs DISJOINT"
-        assert cell["verdict"].endswith(expected), cell
-    assert any(c["verdict"].endswith("CIs DISJOINT") for c in comparison["per_dataset"])
+    # Whether orad and the paper differ: Welch's two-sample test from both sides' seeds, against scipy's own
+    undefended = [c for c in comparison["per_dataset"] if c["method"] == "TD3+BC"]
+    for cell in undefended:
+        attack, _, eps = cell["evaluation"].partition("@")
+        mine = [_score(j, attack, float(eps or 0)) for j in jobs.values()
+                if (j.algo, j.defense, j.dataset) == ("td3bc", "none", cell["dataset"])]
+        test = scipy_stats.ttest_ind_from_stats(np.mean(mine), np.std(mine, ddof=1), len(mine), cell["paper"],
+                                                cell["paper_std"], 5, equal_var=False)
+        d = cell["difference"]
+        assert d["value"] == pytest.approx(np.mean(mine) - cell["paper"])
+        assert (d["low"] > 0 or d["high"] < 0) == (test.pvalue < 0.05), cell
+        assert cell["verdict"].endswith("differs" if test.pvalue < 0.05 else "no difference shown"), cell
+        half = scipy_stats.t.ppf(0.975, d["freedom"]) * d["value"] / test.statistic  # the t statistic is d / se
+        assert [d["low"], d["high"]] == pytest.approx([d["value"] - abs(half), d["value"] + abs(half)])
+    verdicts = {c["verdict"].rsplit("; ", 1)[-1] for c in comparison["per_dataset"]}
+    assert undefended and verdicts <= {"orad higher: differs", "orad lower: differs", "no difference shown"}
+    for cell in comparison["subset"]:  # a mean of means: its difference is of the two centres shown
+        assert cell["difference"]["value"] == pytest.approx(cell["orad"]["value"] - cell["paper"])
     subset = [c for c in comparison["subset"] if c["method"] == "TD3+BC"]
     datasets = ["hopper-expert", "walker2d-expert", "walker2d-medium-replay"]
     assert subset and subset[0]["datasets"] == datasets
@@ -307,6 +320,35 @@ def test_the_papers_interval_of_a_mean_of_means_covers_its_true_value_95_percent
     means, stds = samples.mean(axis=1), samples.std(axis=1, ddof=1)
     covered = [lo <= truth.mean() <= hi for lo, hi in (paper_interval(list(m), list(s)) for m, s in zip(means, stds))]
     assert np.mean(covered) == pytest.approx(0.95, abs=0.015)  # 4000 trials: the binomial sd is 0.0034
+
+
+def test_the_difference_from_the_paper_is_welchs_and_covers_the_true_difference_95_percent_of_the_time():
+    """difference_interval, orad's 3 seeds per dataset against the paper's 5-seed means +- sample stds: on one
+    dataset it is Welch's two-sample interval (scipy's test agrees on both sides of 0); over several datasets its
+    coverage of the true difference of the means of means, simulated, is 95% within the simulation's noise."""
+    from orad.report_paper import difference_interval
+
+    for ours, theirs in (([50.0, 53.0, 58.0], 60.0), ([50.0, 53.0, 58.0], 70.0)):
+        d, low, high, freedom = difference_interval(np.array([ours]).T, [theirs], [6.0])
+        test = scipy_stats.ttest_ind_from_stats(np.mean(ours), np.std(ours, ddof=1), 3, theirs, 6.0, 5,
+                                                equal_var=False)
+        assert d == pytest.approx(np.mean(ours) - theirs) and (low > 0 or high < 0) == (test.pvalue < 0.05)
+        half = scipy_stats.t.ppf(0.975, freedom) * abs(d / test.statistic)
+        assert [low, high] == pytest.approx([d - half, d + half])
+    _, low, high, _ = difference_interval(np.array([[50.0, 53.0, 58.0]]).T, [60.0], [6.0])
+    assert low < 0 < high  # 6.3 apart, with these spreads: no difference shown
+    _, low, high, _ = difference_interval(np.array([[50.0, 53.0, 58.0]]).T, [70.0], [6.0])
+    assert high < 0  # 16.3 apart: orad lower
+    rng = np.random.default_rng(1)
+    truth_ours, truth_paper = np.array([30.0, 100.0, 60.0]), np.array([35.0, 90.0, 61.0])
+    spread_ours, spread_paper = np.array([3.0, 15.0, 6.0]), np.array([2.0, 20.0, 8.0])
+    covered = []
+    for _ in range(3000):
+        ours = rng.normal(truth_ours, spread_ours, (3, 3))  # seeds x datasets
+        theirs = rng.normal(truth_paper, spread_paper, (5, 3))
+        _, low, high, _ = difference_interval(ours, list(theirs.mean(axis=0)), list(theirs.std(axis=0, ddof=1)))
+        covered.append(low <= truth_ours.mean() - truth_paper.mean() <= high)
+    assert np.mean(covered) == pytest.approx(0.95, abs=0.02)  # 3000 trials: the binomial sd is 0.004
 
 
 def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):

@@ -10,10 +10,11 @@ Three comparisons, each only where both sides have the same thing:
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
 way, and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
 95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std; over several
-datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and whether the two CIs
-overlap: the paper's value outside orad's CI says little when the paper's own seeds spread as widely (disjoint
-CIs are the evidence that the two differ). The paper's numbers were made at eps 0.05 with PGD 5
-steps of 0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
+datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and, the verdict that counts,
+Welch's 95% CI of the difference orad - paper from both sides' seeds: both are means of a few seeds with their
+sample spread, so this is the like-with-like test, where orad's bootstrap CI over 3 seeds is only the range of
+its seeds (its real coverage ~75%, not 95%). The paper's numbers were made at eps 0.05 with PGD 5 steps of
+0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import math
 
 from orad import paper
 from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, evaluation_name, percent,
-                              protocol_caption)
+                              protocol_caption, score_matrix)
 
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
@@ -53,29 +54,61 @@ def _inside(value: float, estimate: dict) -> str:
     return "paper inside orad's CI"
 
 
+def _t_interval(centre: float, parts: list[tuple[float, int]]) -> tuple[float, float, float | None]:
+    """The 95% t interval around `centre` of a sum of independent estimates, each given as (its variance, its
+    degrees of freedom): variances summed, Welch-Satterthwaite's degrees of freedom; (low, high, freedom)."""
+    from scipy.stats import t
+
+    total = sum(v for v, _ in parts)
+    if total == 0:  # no spread on either side: a point, and no degrees of freedom to speak of
+        return centre, centre, None
+    freedom = total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0)
+    half = t.ppf(0.975, freedom) * math.sqrt(total)
+    return centre - half, centre + half, freedom
+
+
+def _paper_parts(stds: list[float], seeds: int = paper.PAPER_SEEDS) -> list[tuple[float, int]]:
+    """The variance of each dataset's share of the paper's mean of `len(stds)` per-dataset means."""
+    k = len(stds)
+    return [(std ** 2 / seeds / k ** 2, seeds - 1) for std in stds]
+
+
 def paper_interval(means: list[float], stds: list[float], seeds: int = paper.PAPER_SEEDS) -> tuple[float, float]:
     """The 95% Student-t CI of the paper's mean of per-dataset means, each from `seeds` runs with its std (one
     dataset: the plain t interval; several: their variances of the mean summed, Welch-Satterthwaite's degrees of
     freedom)."""
-    from scipy.stats import t
-
-    k = len(means)
-    variances = [std ** 2 / seeds / k ** 2 for std in stds]  # of each dataset's share of the mean of means
-    total = sum(variances)
-    freedom = total ** 2 / sum(v ** 2 / (seeds - 1) for v in variances) if total > 0 else seeds - 1
-    half = t.ppf(0.975, freedom) * math.sqrt(total)
-    centre = sum(means) / k
-    return centre - half, centre + half
+    low, high, _ = _t_interval(sum(means) / len(means), _paper_parts(stds, seeds))
+    return low, high
 
 
-def _with_paper_interval(cell: dict, rows: list, attack: str) -> dict:
-    """`cell` with the paper's CI over its appendix `rows` (one per dataset) and, when orad's side has a CI,
-    whether the two overlap appended to the verdict."""
-    low, high = paper_interval([r.values[attack] for r in rows], [r.std[attack] for r in rows])
+def difference_interval(matrix, means: list[float], stds: list[float],
+                        seeds: int = paper.PAPER_SEEDS) -> tuple[float, float, float, float | None]:
+    """Welch's 95% CI of orad's mean of per-dataset means minus the paper's, over the same datasets: orad's
+    (runs, datasets) score `matrix` against the paper's per-dataset means and stds of `seeds` runs each (sample
+    stds on both sides); (difference, low, high, degrees of freedom). One dataset: Welch's two-sample t
+    interval."""
+    import numpy as np
+
+    runs, k = matrix.shape
+    ours = [(float(np.var(matrix[:, d], ddof=1)) / runs / k ** 2, runs - 1) for d in range(k)]
+    difference = float(matrix.mean()) - sum(means) / k
+    low, high, freedom = _t_interval(difference, ours + _paper_parts(stds, seeds))
+    return difference, low, high, freedom
+
+
+def _with_difference(cell: dict, matrix, rows: list, attack: str) -> dict:
+    """`cell` with the paper's CI over its appendix `rows` (one per dataset) and, when orad's side has two runs
+    or more, Welch's CI of orad - paper, whose verdict ('differs' where it excludes 0) ends the cell's."""
+    means, stds = [r.values[attack] for r in rows], [r.std[attack] for r in rows]
+    low, high = paper_interval(means, stds)
+    cell = {"paper_ci": [low, high], **cell}
     if cell["runs"] >= MIN_RUNS:
-        e = cell["orad"]
-        cell["verdict"] += "; " + ("CIs overlap" if low <= e["high"] and e["low"] <= high else "CIs DISJOINT")
-    return {"paper_ci": [low, high], **cell}
+        difference, d_low, d_high, freedom = difference_interval(matrix, means, stds)
+        cell["difference"] = {"value": difference, "low": d_low, "high": d_high, "freedom": freedom}
+        shown = d_low > 0 or d_high < 0
+        cell["verdict"] += "; " + ((f"orad {'higher' if difference > 0 else 'lower'}: differs") if shown
+                                   else "no difference shown")
+    return cell
 
 
 def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, orad_clean: dict | None,
@@ -120,7 +153,7 @@ def compare(data: Collected, reps: int) -> dict:
                         out["per_dataset"].append({
                             "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
                             "source": row.source, "paper_std": row.std[attack],
-                            **_with_paper_interval(cell, [row], attack)})
+                            **_with_difference(cell, score_matrix(cells, name, [dataset]), [row], attack)})
             if len(mine) > 1:
                 means = paper.appendix_mean(meta["defense"], mine)
                 orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
@@ -131,7 +164,8 @@ def compare(data: Collected, reps: int) -> dict:
                         rows = [appendix[(meta["defense"], d)] for d in mine]
                         out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
                                               "evaluation": name,
-                                              **_with_paper_interval(cell, rows, attack)})
+                                              **_with_difference(cell, score_matrix(cells, name, mine), rows,
+                                                                 attack)})
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
         if table1 is None:
@@ -162,6 +196,11 @@ def _interval_text(interval: list[float]) -> str:
     return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
+def _difference_text(cell: dict) -> str:
+    d = cell.get("difference")
+    return "-" if d is None else f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]"
+
+
 def render(comparison: dict, data: Collected) -> str:
     caption = protocol_caption(data.protocol)
     paper_protocol = (f"The paper: D4RL v2 datasets (gym, mujoco-py), {paper.PAPER_STEPS // 1000}k steps, "
@@ -175,28 +214,30 @@ def render(comparison: dict, data: Collected) -> str:
              "expected for clean scores; the direction is the comparison that carries over. The paper's own 95% "
              f"CI of its mean (Student's t over its {paper.PAPER_SEEDS} seeds, the appendix's std taken as the "
              "sample std; over several datasets, of the mean of their means, Welch-Satterthwaite degrees of "
-             "freedom) is given too, and whether it overlaps orad's: only disjoint CIs "
-             "show that the two differ.", ""]
+             "freedom) is given too. Whether the two differ is read from Welch's 95% CI of the difference orad - "
+             "paper, from both sides' seeds (sample stds; Welch-Satterthwaite degrees of freedom): 'differs' only "
+             "where it excludes 0. This is the like-with-like test of two means of a few seeds; orad's bootstrap "
+             "CI is not, since over 3 seeds it is the range of the seeds (its coverage is ~75%, not 95%).", ""]
     sources = paper.sources()
     if comparison["per_dataset"]:
         rows = [[c["method"], c["dataset"], c["evaluation"], f"{c['paper']:.2f} +- {c['paper_std']:.2f}",
                  _interval_text(c["paper_ci"]), percent(c["paper_change"]), _orad_text(c),
-                 percent(c["orad_change"]), c["verdict"]]
+                 percent(c["orad_change"]), _difference_text(c), c["verdict"]]
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
         parts.append(_rows_table(
             ["method", "dataset", "evaluation", "paper mean +- std", "paper 95% CI", "paper vs clean",
-             "orad mean [95% CI]", "orad vs clean", "verdict"], rows, True,
+             "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
             "## Per dataset: the paper's appendix (TD3+BC), mean over seeds\n\nSources: "
             + "; ".join(sources[s]["where"] for s in used) + "."))
     if comparison["subset"]:
         rows = [[c["method"], ", ".join(c["datasets"]), c["evaluation"], f"{c['paper']:.2f}",
                  _interval_text(c["paper_ci"]), percent(c["paper_change"]), _orad_text(c),
-                 percent(c["orad_change"]), c["verdict"]]
+                 percent(c["orad_change"]), _difference_text(c), c["verdict"]]
                 for c in comparison["subset"]]
         parts.append(_rows_table(
             ["method", "datasets", "evaluation", "paper mean", "paper 95% CI", "paper vs clean",
-             "orad mean [95% CI]", "orad vs clean", "verdict"], rows, True,
+             "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
             "## Over the datasets both have: the mean of all runs (the paper's from its appendix rows of exactly "
             "these datasets)"))
     if comparison["table1"]:
