@@ -160,10 +160,24 @@ def test_per_dataset_effects_are_the_iqm_difference_over_the_papers_attacks_with
             assert d["value"] == pytest.approx(x - y) and d["low"] <= d["value"] <= d["high"]
             # the defense keeps 70% (seed 0: 40%) more of the clean score under attack; clean scores are equal
             assert e["shown"] == ("higher" if label == "attacked" else "no difference shown"), (dataset, label)
+            # over seeds: each seed's mean over the pooled evaluations, Welch's interval of the difference (scipy's)
+            per_seed = {k: [np.mean([_score(j, a, ev) for a, ev in evals]) for j in sorted(runs[k], key=lambda j: j.seed)]
+                        for k in ("actor", "none")}
+            w = e["seeds_difference"]
+            assert w["value"] == pytest.approx(np.mean(per_seed["actor"]) - np.mean(per_seed["none"]))
+            if label == "attacked":  # seed 0 gains 4 points, seeds 1 and 2 gain 7: the t interval is (0.07, 11.9)
+                welch = scipy_stats.ttest_ind(per_seed["actor"], per_seed["none"], equal_var=False)
+                assert [w["low"], w["high"]] == pytest.approx(list(welch.confidence_interval(0.95)))
+                assert 0 < w["low"] < 1  # wider than the bootstrap's, just above 0
+                assert e["shown_over_seeds"] == "higher" and w["high"] - w["low"] > d["high"] - d["low"]
+            else:  # equal clean scores, seed by seed: no spread in the difference, nothing shown
+                assert w["value"] == pytest.approx(0) and e["shown_over_seeds"] == "no difference shown"
     table = (root / "paper" / "improvement.md").read_text()
     d = effects["hopper-expert"]["attacked"]["difference"]
     assert f"| {defended} | TD3+BC | hopper-expert | " in table
-    assert f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}] | higher |" in table
+    w = effects["hopper-expert"]["attacked"]["seeds_difference"]
+    assert (f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}] | higher | "
+            f"{w['value']:+.2f} [{w['low']:+.2f}, {w['high']:+.2f}] | higher |") in table
 
 
 def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):

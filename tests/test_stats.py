@@ -148,3 +148,26 @@ def test_a_bad_number_of_resamples_is_refused(call):
 def test_empty_thresholds_are_refused():
     with pytest.raises(ConfigError, match="non-empty 1-D"):
         stats.performance_profile({"a": _scores(0)}, np.array([]))
+
+
+def test_welchs_difference_is_scipys_t_interval_and_covers_the_true_difference_95_percent_of_the_time():
+    """Three seeds a side, unequal spreads: the interval is scipy's Welch interval, and over simulated draws it
+    covers the true difference ~95% of the time, where a percentile bootstrap of the same 3 + 3 runs falls short
+    (its interval only spans what the 3 runs happen to show)."""
+    x, y = np.array([50.0, 53.0, 58.0]), np.array([40.0, 41.0, 45.0])
+    e = stats.welch_difference(x, y)
+    welch = scipy_stats.ttest_ind(x, y, equal_var=False)
+    assert e.value == pytest.approx(161 / 3 - 42) and [e.low, e.high] == pytest.approx(list(welch.confidence_interval(0.95)))
+    rng = np.random.default_rng(0)
+    welch_hits, bootstrap_hits = [], []
+    for trial in range(1500):
+        x, y = rng.normal(10.0, 4.0, 3), rng.normal(7.0, 1.0, 3)
+        e = stats.welch_difference(x, y)
+        welch_hits.append(e.low <= 3.0 <= e.high)
+        boot = stats.compare_iqm(x[:, None], y[:, None], paired=False, reps=300, seed=trial).difference
+        bootstrap_hits.append(boot.low <= 3.0 <= boot.high)
+    assert np.mean(welch_hits) == pytest.approx(0.95, abs=0.025)  # 1500 trials: the binomial sd is 0.006
+    assert np.mean(bootstrap_hits) < 0.85  # the bootstrap over 3 runs a side: well under its nominal 95%
+    assert stats.welch_difference([5.0, 5.0], [3.0, 3.0]).as_dict() == {"value": 2.0, "low": 2.0, "high": 2.0}
+    with pytest.raises(ConfigError, match="two runs or more"):
+        stats.welch_difference([5.0], [3.0, 4.0])

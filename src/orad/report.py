@@ -203,7 +203,10 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
                          reps: int) -> dict:
     """Per dataset, IQM(defended) - IQM(undefended), clean and under `attacks` (each a task), with the
     95% bootstrap CI of the difference (each method's runs resampled on their own, as claims.md does): the
-    numbers a per-dataset reading needs, where claims.md pools the datasets of a type."""
+    numbers a per-dataset reading needs, where claims.md pools the datasets of a type. Beside it, the difference
+    of the means over seeds (each seed's mean over the tasks) with Welch's 95% CI: with 3 seeds a side the
+    bootstrap, which resamples each task's runs on their own, is narrower than the seeds allow, and Welch's is the
+    test a reading's verdict on one dataset rests on."""
     effects = {}
     for dataset in datasets:
         entry = {}
@@ -216,6 +219,9 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
             c = stats.compare_iqm(x, y, paired=False, reps=reps)
             entry[label] = {"x": c.x, "y": c.y, "difference": c.difference.as_dict(), "runs": [len(x), len(y)],
                             "shown": _shown(c.difference, min(len(x), len(y)))}
+            if min(len(x), len(y)) >= MIN_RUNS:
+                seeds = stats.welch_difference(x.mean(axis=1), y.mean(axis=1))
+                entry[label] |= {"seeds_difference": seeds.as_dict(), "shown_over_seeds": _shown(seeds, len(x))}
         effects[dataset] = entry
     return effects
 
@@ -300,19 +306,26 @@ def _improvement_table(summary: dict) -> str:
         lines += ["", "## Per dataset: IQM of the defended runs minus the undefended", "",
                   f"Under attack: {', '.join(attacks)} pooled (each a task), as claims.md pools the paper's four "
                   "attacks; 95% bootstrap CI of the difference, each method's runs resampled on their own. "
-                  "'higher' / 'lower' only where the CI excludes 0.", "",
+                  "Beside it, over seeds: the difference of the two methods' means of their seeds' scores (a "
+                  "seed's score: its mean over the tasks) with Welch's 95% CI, the seeds as the independent "
+                  "units; with 3 seeds a side the bootstrap is narrower than the seeds allow. 'higher' / 'lower' "
+                  "only where the CI excludes 0.", "",
                   "| method | against | dataset | under attack: IQM defended / undefended | difference [95% CI] | "
-                  "shown | clean: IQM defended / undefended | difference [95% CI] | shown |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "shown | over seeds: difference [Welch 95% CI] | shown over seeds | clean: IQM defended / "
+                  "undefended | difference [95% CI] | shown | over seeds: difference [Welch 95% CI] | "
+                  "shown over seeds |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for m, dataset, e in per_dataset:
             cells = []
             for label in ("attacked", "clean"):
                 if label not in e:
-                    cells += ["-", "-", "-"]
+                    cells += ["-"] * 5
                     continue
                 c, d = e[label], e[label]["difference"]
+                w = c.get("seeds_difference")
                 cells += [f"{c['x']:.2f} / {c['y']:.2f}", f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]",
-                          c["shown"]]
+                          c["shown"], f"{w['value']:+.2f} [{w['low']:+.2f}, {w['high']:+.2f}]" if w else "-",
+                          c.get("shown_over_seeds", "-")]
             lines.append(f"| {m} | {summary['improvement'][m]['against']} | {dataset} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -187,6 +187,22 @@ class Comparison:
     relative: Estimate | None
 
 
+def welch_difference(x: np.ndarray, y: np.ndarray) -> Estimate:
+    """mean(x) - mean(y) with Welch's 95% t CI (scipy's), x and y one score per run (e.g. a seed's mean over
+    tasks): the small-sample test with the runs as the independent units, where a bootstrap over 3 runs only
+    spans their range. No spread on either side: a point."""
+    from scipy.stats import ttest_ind
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if min(len(x), len(y)) < 2:
+        raise ConfigError("Welch's interval needs two runs or more on each side")
+    difference = float(x.mean() - y.mean())
+    if np.ptp(x) == 0 and np.ptp(y) == 0:
+        return Estimate(difference, difference, difference)
+    low, high = ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    return Estimate(difference, float(low), float(high))
+
+
 def compare_iqm(x: np.ndarray, y: np.ndarray, paired: bool, reps: int = 2_000, seed: int = 0) -> Comparison:
     """IQM(x) - IQM(y) and IQM(x) / IQM(y) - 1 for (runs, tasks) matrices over the same tasks. Runs are
     resampled within each task; `paired` (the same runs scored two ways, e.g. clean and attacked) resamples the
