@@ -223,7 +223,9 @@ def render(checked: dict, data: Collected) -> str:
              "reproduced when entirely on the other side, else inconclusive. 'No gain' is reproduced when the CI "
              f"of the relative change lies below +{100 * NO_CHANGE:.0f}%, not reproduced when the CI of x - y lies "
              "above 0, else inconclusive. A claim is reproduced when all its rows are, not reproduced when any "
-             "row is.", ""]
+             "row is. A percentile bootstrap over few runs per dataset covers less than its nominal 95% (of a "
+             "3-seed mean, ~75%: tests/test_stats.py), so with few seeds a verdict whose CI only just clears 0 is "
+             "fragile; improvement.md gives each dataset's effects over seeds with Welch's CI as well.", ""]
     for c in checked["claims"]:
         partial = " (on fewer datasets than the paper's: provisional)" if c["partial"] else ""
         parts += [f"## Claim {c['number']}: {c['statement']} -- **{c['verdict']}**{partial}", ""]
