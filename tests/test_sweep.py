@@ -155,6 +155,14 @@ def test_status_shows_where_each_running_job_stands_from_its_run_directory(local
     assert running["worker"] == "elsewhere:1" and running["progress"] == f"evaluating: {stored} evaluations stored"
     text = run_cli("sweep", "--status", "--store", str(copy))
     assert f"running: {running['label']} (elsewhere:1): evaluating: {stored} evaluations stored" in text.stdout
+    assert json.loads(status.stdout)["running_worker_gone"] == 0 and "worker gone" not in text.stdout
+    with sqlite3.connect(copy) as db:  # that worker falls silent: its run is counted as one to hand out again
+        db.execute("UPDATE runs SET heartbeat=?, started=? WHERE key=?", (time.time() - 3600, time.time() - 3600, key))
+    text = run_cli("sweep", "--status", "--store", str(copy))
+    assert "1 running (1 of them with their worker gone, to be handed out again)" in text.stdout, text.stdout
+    assert "its worker is gone: the sweep hands the run out again" in text.stdout
+    with sqlite3.connect(copy) as db:
+        db.execute("UPDATE runs SET heartbeat=? WHERE key=?", (time.time(), key))
 
     folder = copy.parent / "runs" / key
     with sqlite3.connect(copy) as db:

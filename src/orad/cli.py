@@ -437,14 +437,16 @@ def _sweep_status(args) -> int:
     failed = [r for r in runs if r["status"] == "failed"]
     # a finished run reopened because the spec asks for evaluations it lacks: trained, only evaluations to make
     again = sum(r["status"] in ("pending", "running") and r["finished"] is not None for r in runs)
+    gone = sum(r["progress"].startswith("its worker is gone") for r in running)  # "running" rows of dead workers
     summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals, "to_evaluate_again": again,
-               "running_runs": running,
+               "running_worker_gone": gone, "running_runs": running,
                "failed_runs": [{"label": r["label"], "error": (r["error"] or "").splitlines()[-1:]} for r in failed]}
     if args.json:
         _print_json(summary)
     else:
-        print(f"{store_path}: {counts['done']}/{len(runs)} runs done, {counts['running']} running, "
-              f"{counts['pending']} pending, {counts['failed']} failed"
+        print(f"{store_path}: {counts['done']}/{len(runs)} runs done, {counts['running']} running"
+              + (f" ({gone} of them with their worker gone, to be handed out again)" if gone else "")
+              + f", {counts['pending']} pending, {counts['failed']} failed"
               + (f" ({again} of the runs not done are trained, with only evaluations left)" if again else "")
               + f"; {evals} evaluations stored")
         for r in running:
