@@ -49,4 +49,3 @@ last=$(( $(nproc) - 1 )); first=$(( last - cores + 1 ))
 # TD3+BC run on walker2d (the paper's Table 1 and the lambda panel), then the rest in the preset's order.
 exec taskset -c "$first-$last" .venv/bin/orad sweep paper-cpu --workers "$cores" --store "$live" \
   --first 'td3bc+actor*/halfcheetah-expert/*' --first 'td3bc*/walker2d-*'
-

@@ -417,7 +417,7 @@ def _sweep_status(args) -> int:
     from collections import Counter
 
     from orad.experiments.runner import run_progress
-    from orad.experiments.store import Store
+    from orad.experiments.store import Store, run_alive
 
     if args.store is None and args.spec is None:
         raise ConfigError("--status needs --store FILE (or the spec whose default store to read)")
@@ -437,7 +437,7 @@ def _sweep_status(args) -> int:
     failed = [r for r in runs if r["status"] == "failed"]
     # a finished run reopened because the spec asks for evaluations it lacks: trained, only evaluations to make
     again = sum(r["status"] in ("pending", "running") and r["finished"] is not None for r in runs)
-    gone = sum(r["progress"].startswith("its worker is gone") for r in running)  # "running" rows of dead workers
+    gone = sum(r["status"] == "running" and not run_alive(r) for r in runs)  # rows whose worker died
     summary = {"store": str(store_path), **counts, "runs": len(runs), "evals": evals, "to_evaluate_again": again,
                "running_worker_gone": gone, "running_runs": running,
                "failed_runs": [{"label": r["label"], "error": (r["error"] or "").splitlines()[-1:]} for r in failed]}

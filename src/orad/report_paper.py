@@ -19,9 +19,7 @@ its seeds (its real coverage ~75%, not 95%). The paper's numbers were made at ep
 
 from __future__ import annotations
 
-import math
-
-from orad import paper
+from orad import paper, stats
 from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, evaluation_name, percent,
                               protocol_caption, score_matrix)
 
@@ -54,19 +52,6 @@ def _inside(value: float, estimate: dict) -> str:
     return "paper inside orad's CI"
 
 
-def _t_interval(centre: float, parts: list[tuple[float, int]]) -> tuple[float, float, float | None]:
-    """The 95% t interval around `centre` of a sum of independent estimates, each given as (its variance, its
-    degrees of freedom): variances summed, Welch-Satterthwaite's degrees of freedom; (low, high, freedom)."""
-    from scipy.stats import t
-
-    total = sum(v for v, _ in parts)
-    if total == 0:  # no spread on either side: a point, and no degrees of freedom to speak of
-        return centre, centre, None
-    freedom = total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0)
-    half = t.ppf(0.975, freedom) * math.sqrt(total)
-    return centre - half, centre + half, freedom
-
-
 def _paper_parts(stds: list[float], seeds: int = paper.PAPER_SEEDS) -> list[tuple[float, int]]:
     """The variance of each dataset's share of the paper's mean of `len(stds)` per-dataset means."""
     k = len(stds)
@@ -77,7 +62,7 @@ def paper_interval(means: list[float], stds: list[float], seeds: int = paper.PAP
     """The 95% Student-t CI of the paper's mean of per-dataset means, each from `seeds` runs with its std (one
     dataset: the plain t interval; several: their variances of the mean summed, Welch-Satterthwaite's degrees of
     freedom)."""
-    low, high, _ = _t_interval(sum(means) / len(means), _paper_parts(stds, seeds))
+    low, high, _ = stats.satterthwaite_interval(sum(means) / len(means), _paper_parts(stds, seeds))
     return low, high
 
 
@@ -92,7 +77,7 @@ def difference_interval(matrix, means: list[float], stds: list[float],
     runs, k = matrix.shape
     ours = [(float(np.var(matrix[:, d], ddof=1)) / runs / k ** 2, runs - 1) for d in range(k)]
     difference = float(matrix.mean()) - sum(means) / k
-    low, high, freedom = _t_interval(difference, ours + _paper_parts(stds, seeds))
+    low, high, freedom = stats.satterthwaite_interval(difference, ours + _paper_parts(stds, seeds))
     return difference, low, high, freedom
 
 

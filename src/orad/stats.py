@@ -17,6 +17,7 @@ thousands of them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -185,6 +186,20 @@ class Comparison:
     y: float
     difference: Estimate
     relative: Estimate | None
+
+
+def satterthwaite_interval(centre: float, parts: list[tuple[float, int]]) -> tuple[float, float, float | None]:
+    """The 95% t interval around `centre` of a sum of independent estimates, each given as (its variance, its
+    degrees of freedom): variances summed, Welch-Satterthwaite's degrees of freedom; (low, high, freedom).
+    For estimates known only by their mean and std (a paper's), where `welch_difference` needs the runs."""
+    from scipy.stats import t
+
+    total = sum(v for v, _ in parts)
+    if total == 0:  # no spread on either side: a point, and no degrees of freedom to speak of
+        return centre, centre, None
+    freedom = total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0)
+    half = float(t.ppf(0.975, freedom)) * math.sqrt(total)
+    return centre - half, centre + half, freedom
 
 
 def welch_difference(x: np.ndarray, y: np.ndarray) -> Estimate:

@@ -41,13 +41,13 @@ def run_progress(store_path: Path, run: dict, evaluations: int) -> str:
     from orad import checkpoint
     from orad.errors import RunDirError
 
-    from orad.experiments.store import _alive, this_host
+    from orad.experiments.store import on_this_host, run_alive
 
     folder = runs_dir(store_path) / run["key"]
-    if not _alive(run.get("worker"), max(run.get("started") or 0, run.get("heartbeat") or 0) or None):
+    if not run_alive(run):
         return "its worker is gone: the sweep hands the run out again"
     if not folder.is_dir():
-        if (run.get("worker") or "").rsplit(":", 1)[0] == this_host():
+        if on_this_host(run.get("worker")):
             return "preparing: no run directory yet (its dataset is being built or loaded)"
         return "its run directory is on its worker's machine"
     rundir = RunDir.at(folder)
@@ -318,12 +318,13 @@ def first_keys(spec: ExperimentSpec, patterns: tuple[str, ...]) -> frozenset[str
 
     from orad.errors import ConfigError
 
-    for pattern in patterns:
-        if not any(fnmatchcase(job.label, pattern) for job in spec.jobs):
+    matched = {p: {j.key for j in spec.jobs if fnmatchcase(j.label, p)} for p in patterns}
+    for pattern, keys in matched.items():
+        if not keys:
             raise ConfigError(f"--first {pattern!r} matches no run of spec {spec.name} (labels look like "
                               f"{spec.jobs[0].label!r}; * matches anything, so 'td3bc*/walker2d-*' matches every "
                               "TD3+BC run on walker2d)")
-    return frozenset(j.key for j in spec.jobs if any(fnmatchcase(j.label, p) for p in patterns))
+    return frozenset().union(*matched.values())
 
 
 def _datasets_with_work(spec: ExperimentSpec, store: Store, first: frozenset[str] = frozenset()) -> list[str]:

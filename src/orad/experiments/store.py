@@ -21,6 +21,7 @@ came from), it has not reported for STALE_S seconds (workers report every minute
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import socket
@@ -50,6 +51,7 @@ CREATE TABLE IF NOT EXISTS evals (
 """
 
 
+@functools.cache  # fixed for the process's life; claims and --status ask it once per running row
 def this_host() -> str:
     """This machine's name in the store: its hostname and boot id. Machines lent to successive sessions share a
     hostname, and a store committed on one and resumed on the next would otherwise take an old claim's pid,
@@ -68,16 +70,25 @@ def this_worker() -> str:
 STALE_S = 300.0  # a worker on another host that has not reported for this long is taken for dead
 
 
+def on_this_host(worker: str | None) -> bool:
+    """Whether a claim ('host@boot:pid') was made by a process of this host, in this boot."""
+    return bool(worker) and ":" in worker and worker.rsplit(":", 1)[0] == this_host()
+
+
+def run_alive(run: dict) -> bool:
+    """Whether the worker of a stored run row (Store.runs()) still runs it, judged as `claim_group` judges it."""
+    return _alive(run.get("worker"), max(run.get("started") or 0, run.get("heartbeat") or 0) or None)
+
+
 def _alive(worker: str | None, last_seen: float | None) -> bool:
     """Whether a job's worker is still running: on this host, whether its process exists; on another host
     (a Ray cluster), whether it has reported (claim or heartbeat) within STALE_S seconds."""
     if not worker or ":" not in worker:
         return False
-    host, pid = worker.rsplit(":", 1)
-    if host != this_host():
+    if not on_this_host(worker):
         return last_seen is not None and time.time() - last_seen < STALE_S
     try:
-        os.kill(int(pid), 0)
+        os.kill(int(worker.rsplit(":", 1)[1]), 0)
     except (ProcessLookupError, ValueError):
         return False
     except PermissionError:
