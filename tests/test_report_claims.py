@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy import stats as scipy_stats
 from scipy.stats import trim_mean
 
 from orad import paper, report_claims, report_data, stats
@@ -68,12 +69,42 @@ def test_attack_claims_follow_the_known_drops_and_carry_the_papers_numbers(claim
     undefended = [j for j in jobs if j.defense == "none"]
     assert critic["x"] == pytest.approx(trim_mean([_score(j, "critic") for j in undefended], 0.25))
     assert critic["difference"]["value"] == pytest.approx(-25.0)
-    # Paired: the same runs under both evaluations, a constant drop: the CI has no width.
+    # Paired: the same runs under both evaluations, a constant drop: neither CI has width.
     assert critic["difference"]["low"] == pytest.approx(-25.0) and critic["difference"]["high"] == pytest.approx(-25.0)
+    seeds = critic["seeds"]
+    assert seeds["difference"] == pytest.approx({"value": -25.0, "low": -25.0, "high": -25.0})
+    # The level over seeds: the mean over datasets of the seeds' mean there (all datasets have 3 seeds: the mean).
+    assert seeds["x"] == pytest.approx(np.mean([_score(j, "critic") for j in undefended]))
     assert critic["paper_change"] == pytest.approx(37 / 87 - 1)
     assert (critic["datasets"], critic["of"], critic["runs"]) == (9, 9, [3, 3])
     assert [r["comparison"] for r in two["rows"]] == ["robust_critic vs critic", "critic vs actor", "actor vs random"]
     assert "## Claim 2: attack strength: robust critic > critic > actor > random -- **reproduced**" in text
+
+
+def test_a_defense_row_over_seeds_is_welchs_test_per_dataset_combined(claims):
+    """The actor defense under attack on one dataset type: per dataset, each seed's mean over the four attacks;
+    on one dataset the interval is scipy's Welch interval of those means, over three the Satterthwaite sum."""
+    by_number, _, jobs = claims
+    attacks = paper.PAPER_ATTACKS
+
+    def seed_means(defense, dataset):
+        return np.array([np.mean([_score(j, a) for a in attacks]) for j in jobs
+                         if j.defense == defense and j.dataset == dataset])
+
+    expert = next(r for r in by_number[4]["rows"] if "on expert" in r["comparison"])
+    groups = [(seed_means("actor", d), seed_means("none", d)) for d in NINE if report_data.dataset_type(d) == "expert"]
+    # By hand: the mean of the datasets' differences; the variances of the six seed means summed over 3^2;
+    # Welch-Satterthwaite's degrees of freedom (2 for each side's 3 seeds).
+    pieces = [np.var(side, ddof=1) / 3 / 9 for pair in groups for side in pair]
+    freedom = sum(pieces) ** 2 / sum(p ** 2 / 2 for p in pieces)
+    half = scipy_stats.t.ppf(0.975, freedom) * np.sqrt(sum(pieces))
+    centre = np.mean([x.mean() - y.mean() for x, y in groups])
+    assert expert["seeds"]["difference"] == pytest.approx({"value": centre, "low": centre - half, "high": centre + half})
+    assert expert["seeds"]["freedom"] == pytest.approx(freedom)
+    # On one dataset it is Welch's test itself.
+    welch = scipy_stats.ttest_ind(*groups[0], equal_var=False).confidence_interval(0.95)
+    single = stats.compare_over_seeds(groups[:1], paired=False).difference
+    assert [single.low, single.high] == pytest.approx(list(welch))
 
 
 def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
@@ -85,15 +116,15 @@ def test_defense_claims_give_the_verdicts_built_into_the_scores(claims):
     five = {r["comparison"]: r for r in by_number[5]["rows"]}
     assert five["critic defense vs TD3+BC on medium-expert, under attack"]["verdict"] == "reproduced"
     assert five["critic defense vs TD3+BC on expert, under attack"]["verdict"] == "reproduced"  # no gain
-    assert five["critic defense vs TD3+BC on expert, under attack"]["relative"]["high"] < NO_CHANGE
+    assert five["critic defense vs TD3+BC on expert, under attack"]["seeds"]["relative"]["high"] < NO_CHANGE
     six = {r["comparison"]: r for r in by_number[6]["rows"]}
     assert six["actor defense vs TD3+BC, clean"]["verdict"] == "reproduced"
     assert six["critic defense vs TD3+BC, clean"]["verdict"] == "not reproduced"  # 10 lower by construction
     assert by_number[6]["verdict"] == "not reproduced"
-    # Whatever the pooled numbers give, each verdict is the documented rule applied to the CI shown.
+    # Whatever the pooled numbers give, each verdict is the documented rule applied to the CI over seeds shown.
     for claim in by_number.values():
         for row in claim["rows"]:
-            d, rel = row["difference"], row["relative"]
+            d, rel = row["seeds"]["difference"], row["seeds"]["relative"]
             if row["expects"] == "no gain":
                 expected = ("not reproduced" if d["low"] > 0 else "reproduced" if rel["high"] < NO_CHANGE
                             else "inconclusive")
@@ -122,9 +153,11 @@ def test_the_papers_same_datasets_change_is_its_appendix_over_the_rows_own_datas
                                 and not d.endswith("medium-expert") for a in paper.PAPER_ATTACKS)
     assert expert["paper_same_datasets"] == pytest.approx(level("actor") / level("none") - 1)
     assert expert["paper_change"] is None  # the text states no per-type number
-    rel = expert["relative"]
+    rel = expert["seeds"]["relative"]  # a ratio of means against a ratio of means
     assert expert["paper_same_inside"] == (rel["low"] <= expert["paper_same_datasets"] <= rel["high"])
-    assert "| paper, text (9 datasets) | inside CI | paper, same datasets | inside CI |" in text
+    critic_iqm = critic["relative"]  # the text's IQM ratio against orad's IQM ratio
+    assert critic["paper_inside"] == (critic_iqm["low"] <= critic["paper_change"] <= critic_iqm["high"])
+    assert "| paper, text (9 datasets) | inside the IQM CI | paper, same datasets | inside the seeds' CI |" in text
 
 
 def test_a_partial_store_is_compared_with_the_paper_on_its_own_datasets(tmp_path):

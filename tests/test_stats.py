@@ -171,3 +171,52 @@ def test_welchs_difference_is_scipys_t_interval_and_covers_the_true_difference_9
     assert stats.welch_difference([5.0, 5.0], [3.0, 3.0]).as_dict() == {"value": 2.0, "low": 2.0, "high": 2.0}
     with pytest.raises(ConfigError, match="two runs or more"):
         stats.welch_difference([5.0], [3.0, 4.0])
+
+
+def test_the_comparison_over_seeds_is_welchs_or_the_paired_t_test_on_one_dataset():
+    x, y = np.array([50.0, 53.0, 58.0]), np.array([40.0, 41.0, 45.0, 47.0])
+    unpaired = stats.compare_over_seeds([(x, y)], paired=False)
+    assert (unpaired.x, unpaired.y) == pytest.approx((x.mean(), y.mean()))
+    assert [unpaired.difference.low, unpaired.difference.high] == pytest.approx(
+        list(scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)))
+    z = np.array([44.0, 43.0, 51.0])
+    paired = stats.compare_over_seeds([(x, z)], paired=True)
+    assert [paired.difference.low, paired.difference.high] == pytest.approx(
+        list(scipy_stats.ttest_rel(x, z).confidence_interval(0.95)))
+    assert paired.freedom == pytest.approx(2.0)
+    # A constant paired drop: no spread, a point; its ratio too.
+    drop = stats.compare_over_seeds([(x - 5, x)], paired=True)
+    assert drop.difference.as_dict() == pytest.approx({"value": -5.0, "low": -5.0, "high": -5.0})
+    # y's level known exactly (no spread): Fieller's interval is the difference's divided by that level.
+    known = stats.compare_over_seeds([(x, np.full(3, 40.0))], paired=False)
+    assert [known.relative.low, known.relative.high] == pytest.approx(
+        [known.difference.low / 40.0, known.difference.high / 40.0])
+    with pytest.raises(ConfigError, match="two runs or more"):
+        stats.compare_over_seeds([(x, y), (x[:1], y)], paired=False)
+    with pytest.raises(ConfigError, match="same runs"):
+        stats.compare_over_seeds([(x, y)], paired=True)
+
+
+def test_the_comparison_over_seeds_pools_datasets_and_covers_95_percent():
+    """Three datasets of 3 seeds a side, unequal levels and spreads: the level is the mean of the datasets' means
+    (rliable's mean aggregate of the pooled matrix), and both the difference's and the ratio's intervals cover
+    the true values ~95% of the time, paired or not."""
+    rng = np.random.default_rng(1)
+    means_x, means_y, spread = np.array([60.0, 90.0, 30.0]), np.array([50.0, 85.0, 30.0]), np.array([6.0, 2.0, 9.0])
+    true_difference, true_ratio = means_x.mean() - means_y.mean(), means_x.mean() / means_y.mean() - 1
+    groups = [(rng.normal(mx, s, 3), rng.normal(my, s, 3)) for mx, my, s in zip(means_x, means_y, spread)]
+    c = stats.compare_over_seeds(groups, paired=False)
+    pooled_x = np.stack([g[0] for g in groups], axis=1)  # (runs, datasets)
+    assert c.x == pytest.approx(stats.aggregate({"x": pooled_x}, ("mean",), reps=10)["x"]["mean"].value)
+    for paired in (False, True):
+        hits = {"difference": [], "relative": []}
+        for _ in range(1000):  # the binomial sd at 95%: 0.007
+            shared = rng.normal(0, 5, (3, 3)) if paired else 0  # a run's own level, shared by its two scores
+            groups = [(mx + shared[:, i] + rng.normal(0, s, 3) if paired else rng.normal(mx, s, 3),
+                       my + shared[:, i] + rng.normal(0, s, 3) if paired else rng.normal(my, s, 3))
+                      for i, (mx, my, s) in enumerate(zip(means_x, means_y, spread))]
+            c = stats.compare_over_seeds(groups, paired=paired)
+            hits["difference"].append(c.difference.low <= true_difference <= c.difference.high)
+            hits["relative"].append(c.relative.low <= true_ratio <= c.relative.high)
+        for name, found in hits.items():
+            assert np.mean(found) == pytest.approx(0.95, abs=0.03), (paired, name)

@@ -1,4 +1,5 @@
-"""`claims.md`: each claim of the paper's Section 5 about TD3+BC, checked against a store by bootstrap CIs.
+"""`claims.md`: each claim of the paper's Section 5 about TD3+BC, checked against a store, by tests whose units are
+the seeds.
 
 The claims, in the paper's order, all at its eps (0.05) and over its four attacks:
   1. every attack lowers the score (IQM over the nine datasets: random -18%, actor -39%, critic -57%, robust
@@ -8,29 +9,36 @@ The claims, in the paper's order, all at its eps (0.05) and over its four attack
   4. the actor defense beats the baseline under attack on every dataset type;
   5. the critic defense does not improve on expert or medium-replay data, and does on medium-expert;
   6. (the abstract) the defenses improve the policy in clean environments too.
-"Under attack" pools the four attacks: each (attack, dataset) is a task and the IQM is over runs x tasks. The
-text does not say what it pooled; this is the reading closest to its Figure 2 ("evaluated with various
-attacks"). Every estimate is an IQM with a 95% stratified-bootstrap CI of the difference (stats.compare_iqm):
-paired for two evaluations of the same runs, unpaired for two methods.
+"Under attack" pools the four attacks: each (attack, dataset) is a task. The text does not say what it pooled;
+this is the reading closest to its Figure 2 ("evaluated with various attacks").
+
+Each comparison is made twice. The verdict's test is over seeds (stats.compare_over_seeds): each side's level is
+the mean over datasets of its seeds' mean scores (a seed's score on a dataset: its mean over the pooled tasks
+there), x - y with a t interval built from the seeds' variances (Welch's per dataset for two methods, the paired
+t test for two evaluations of the same runs), x / y - 1 with Fieller's interval. Beside it, the paper's own
+statistic: IQMs with stratified-bootstrap CIs (stats.compare_iqm). The bootstrap is not the verdict's test:
+over 3 seeds it spans only the seeds' range (~75% coverage of a 3-seed mean), where the t interval covers ~95%.
 
 Verdict rules, so a reader can check each one from the numbers in the table (a comparison with fewer than
-MIN_RUNS runs per dataset on either side is inconclusive whatever its CI: a bootstrap of one run has no spread):
-  "A lower than B" (or higher): reproduced when the CI of IQM(A) - IQM(B) lies entirely below 0 (above);
+MIN_RUNS runs per dataset on either side is inconclusive: one run has no spread):
+  "A lower than B" (or higher): reproduced when the CI over seeds of A - B lies entirely below 0 (above);
       not reproduced when it lies entirely on the other side; inconclusive when it holds 0.
-  "A does not improve over B": reproduced when the CI of the relative change lies entirely below +2% (no gain
-      beyond noise-level); not reproduced when the CI of the difference lies entirely above 0; else
-      inconclusive (with few seeds, the usual outcome: absence of a gain is hard to show).
+  "A does not improve over B": reproduced when the CI over seeds of the relative change lies entirely below
+      +2% (no gain beyond noise-level); not reproduced when the CI of the difference lies entirely above 0;
+      else inconclusive (with few seeds, the usual outcome: absence of a gain is hard to show).
   A claim made of several comparisons (the ranking; "every dataset type") is reproduced when all of them are,
   not reproduced when any is, else inconclusive.
-Separately, each row says whether the paper's own relative change lies inside orad's CI of it: the direction
-is what carries over from D4RL's datasets and 500k steps to orad's; the size need not. Two of the paper's
-numbers are shown: the text's (IQM over all nine datasets; claims 1-3 only) and the same change computed from
-the appendix's per-dataset means over exactly the datasets the row covers (a mean of means, as the appendix
-gives no per-run scores), so that a partial store, or a per-type row, is compared like with like.
+Separately, each row says whether the paper's own relative change lies inside orad's CI of it, like with like:
+the text's figure (an IQM ratio over all nine datasets; claims 1-3 only) against orad's IQM CI, and the same
+change computed from the appendix's per-dataset means over exactly the datasets the row covers (a ratio of
+means, as the appendix gives no per-run scores) against orad's CI over seeds, which is a ratio of means too.
+The direction is what carries over from D4RL's datasets and 500k steps to orad's; the size need not.
 A claim is only checked over datasets every method involved has; rows say how many of the paper's nine.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from orad import paper, stats
 from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, dataset_type, evaluation_name, percent,
@@ -49,7 +57,7 @@ def _direction(difference: stats.Estimate, sense: str) -> str:
     raise ValueError(sense)
 
 
-def _no_gain(comparison: stats.Comparison) -> str:
+def _no_gain(comparison: stats.SeedComparison) -> str:
     if comparison.difference.low > 0:
         return "not reproduced"
     if comparison.relative is not None and comparison.relative.high < NO_CHANGE:
@@ -88,6 +96,14 @@ def _td3bc_methods(data: Collected) -> dict[str, str]:
     return found
 
 
+def _per_dataset(x: np.ndarray, y: np.ndarray, datasets: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x, y) per dataset, each a run's mean over that dataset's tasks: the columns of a pooled matrix run
+    evaluation by evaluation over the same datasets (report_data.pooled_matrix), so column j is dataset
+    j % datasets."""
+    strata = np.arange(x.shape[1]) % datasets
+    return [(x[:, strata == d].mean(axis=1), y[:, strata == d].mean(axis=1)) for d in range(datasets)]
+
+
 def check(data: Collected, reps: int) -> dict:
     """{"claims": [...], "not_checked": [...]}: each claim with its comparisons (numbers and verdicts)."""
     out: dict = {"claims": [], "not_checked": []}
@@ -108,18 +124,25 @@ def check(data: Collected, reps: int) -> dict:
         if x is None or y is None:
             return None
         c = stats.compare_iqm(x, y, paired, reps=reps)
-        verdict = _no_gain(c) if sense == NULL_CLAIM else _direction(c.difference, sense)
-        if min(x.shape[0], y.shape[0]) < MIN_RUNS:  # one run per dataset: the bootstrap has no spread to show
-            verdict = "inconclusive"
-        def within(change):  # does orad's CI of the relative change hold the paper's?
-            return None if change is None or c.relative is None else c.relative.low <= change <= c.relative.high
+        if min(x.shape[0], y.shape[0]) < MIN_RUNS:  # one run per dataset: no spread, so no test and no verdict
+            seeds, verdict = None, "inconclusive"
+        else:
+            seeds = stats.compare_over_seeds(_per_dataset(x, y, len(datasets)), paired)
+            verdict = _no_gain(seeds) if sense == NULL_CLAIM else _direction(seeds.difference, sense)
+
+        def within(change, interval):  # does orad's CI of the relative change hold the paper's?
+            return None if change is None or interval is None else interval.low <= change <= interval.high
 
         same_change = paper_same_datasets(*same, datasets)
         return {"comparison": label, "expects": sense, "x": c.x, "y": c.y, "difference": c.difference.as_dict(),
-                "relative": c.relative.as_dict() if c.relative else None, "paper_change": paper_change,
-                "paper_inside": within(paper_change), "paper_same_datasets": same_change,
-                "paper_same_inside": within(same_change), "verdict": verdict, "datasets": len(datasets), "of": of,
-                "runs": [int(x.shape[0]), int(y.shape[0])]}
+                "relative": c.relative.as_dict() if c.relative else None,
+                "seeds": None if seeds is None else {
+                    "x": seeds.x, "y": seeds.y, "difference": seeds.difference.as_dict(),
+                    "relative": seeds.relative.as_dict() if seeds.relative else None, "freedom": seeds.freedom},
+                "paper_change": paper_change, "paper_inside": within(paper_change, c.relative),
+                "paper_same_datasets": same_change,
+                "paper_same_inside": within(same_change, seeds.relative if seeds else None), "verdict": verdict,
+                "datasets": len(datasets), "of": of, "runs": [int(x.shape[0]), int(y.shape[0])]}
 
     def claim(number, statement, rows):
         rows = [r for r in rows if r is not None]
@@ -209,38 +232,48 @@ def _yes_no(inside: bool | None) -> str:
     return "-" if inside is None else ("yes" if inside else "no")
 
 
+def _interval(e: dict | None, form=_number) -> str:
+    return "-" if e is None else f"{form(e['value'])} [{form(e['low'])}, {form(e['high'])}]"
+
+
 def render(checked: dict, data: Collected) -> str:
     parts = ["# The paper's claims about TD3+BC, checked against this store", "",
              protocol_caption(data.protocol), "",
-             "Each row: IQM of x and of y (normalized scores), x - y and x's relative change with 95% "
-             "stratified-bootstrap CIs, the paper's relative change and whether it lies inside orad's CI, and the "
-             "verdict by the rules below. The paper's change is given twice: as its text states it (IQM over "
-             "all nine datasets; claims 1-3 only), and from its appendix means over the row's own datasets "
-             "(a mean of per-dataset means; the like-for-like comparison while a store is partial, and the "
-             "only one per dataset type). Under attack = the paper's four attacks at eps "
-             f"{paper.PAPER_EPS} pooled (each attack x dataset a task).", "",
-             "Rules: 'x lower/higher than y' is reproduced when the CI of x - y lies entirely below/above 0, not "
-             "reproduced when entirely on the other side, else inconclusive. 'No gain' is reproduced when the CI "
-             f"of the relative change lies below +{100 * NO_CHANGE:.0f}%, not reproduced when the CI of x - y lies "
-             "above 0, else inconclusive. A claim is reproduced when all its rows are, not reproduced when any "
-             "row is. A percentile bootstrap over few runs per dataset covers less than its nominal 95% (of a "
-             "3-seed mean, ~75%: tests/test_stats.py), so with few seeds a verdict whose CI only just clears 0 is "
-             "fragile; improvement.md gives each dataset's effects over seeds with Welch's CI as well.", ""]
+             "Each row compares x with y twice. Over seeds (the verdict's test): each side's level is the mean over "
+             "the row's datasets of its seeds' mean scores there (a seed's score on a dataset: its mean over the "
+             "pooled attacks; the level equals aggregate.md's mean), x - y with a 95% t CI whose units are the "
+             "seeds (Welch's per dataset, or the paired t test where x and y are the same runs scored two ways; "
+             "combined over datasets with Welch-Satterthwaite's degrees of freedom), and x's relative change with "
+             "Fieller's 95% CI. By IQM (the paper's statistic): IQM of x and of y, x - y and the relative change "
+             "with 95% stratified-bootstrap CIs. The paper's change is given twice: as its text states it (IQM over "
+             "all nine datasets; claims 1-3 only), checked against orad's IQM CI, and from its appendix means over "
+             "the row's own datasets (a ratio of means of per-dataset means: the like-for-like comparison while a "
+             "store is partial, and the only one per dataset type), checked against orad's CI over seeds. Under "
+             f"attack = the paper's four attacks at eps {paper.PAPER_EPS} pooled (each attack x dataset a task).", "",
+             "Rules, applied to the CIs over seeds: 'x lower/higher than y' is reproduced when the CI of x - y lies "
+             "entirely below/above 0, not reproduced when entirely on the other side, else inconclusive. 'No gain' "
+             f"is reproduced when the CI of the relative change lies below +{100 * NO_CHANGE:.0f}%, not reproduced "
+             "when the CI of x - y lies above 0, else inconclusive. A claim is reproduced when all its rows are, "
+             "not reproduced when any row is. Why over seeds: the seeds are the independent units, and a "
+             "percentile bootstrap over 3 of them spans only their range (a 3-seed mean's covers ~75% of the "
+             "time; the t interval ~95%: benchmarks/interval_coverage.py, tests/test_stats.py).", ""]
     for c in checked["claims"]:
         partial = " (on fewer datasets than the paper's: provisional)" if c["partial"] else ""
         parts += [f"## Claim {c['number']}: {c['statement']} -- **{c['verdict']}**{partial}", ""]
         if c.get("note"):
             parts += [c["note"], ""]
-        parts += ["| comparison | expects | IQM x | IQM y | x - y [95% CI] | relative [95% CI] "
-                  "| paper, text (9 datasets) | inside CI | paper, same datasets | inside CI "
+        parts += ["| comparison | expects | mean x | mean y | x - y over seeds [95% CI] | relative [95% CI, Fieller] "
+                  "| IQM x | IQM y | IQM x - y [95% bootstrap CI] | IQM relative [95% CI] "
+                  "| paper, text (9 datasets) | inside the IQM CI | paper, same datasets | inside the seeds' CI "
                   "| datasets | runs per dataset (x / y) | verdict |",
-                  "|---|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
+                  "|---|---|---:|---:|---|---|---:|---:|---|---|---:|---|---:|---|---:|---:|---|"]
         for r in c["rows"]:
-            d, rel = r["difference"], r["relative"]
-            relative = f"{percent(rel['value'])} [{percent(rel['low'])}, {percent(rel['high'])}]" if rel else "-"
+            seeds = r["seeds"] or {}
             expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
-            cells = [r["comparison"], expects, _number(r["x"]), _number(r["y"]),
-                     f"{_number(d['value'])} [{_number(d['low'])}, {_number(d['high'])}]", relative,
+            cells = [r["comparison"], expects,
+                     _number(seeds["x"]) if seeds else "-", _number(seeds["y"]) if seeds else "-",
+                     _interval(seeds.get("difference")), _interval(seeds.get("relative"), percent),
+                     _number(r["x"]), _number(r["y"]), _interval(r["difference"]), _interval(r["relative"], percent),
                      percent(r["paper_change"]), _yes_no(r["paper_inside"]),
                      percent(r["paper_same_datasets"]), _yes_no(r["paper_same_inside"]),
                      f"{r['datasets']} of {r['of']}",

@@ -218,6 +218,77 @@ def welch_difference(x: np.ndarray, y: np.ndarray) -> Estimate:
     return Estimate(difference, float(low), float(high))
 
 
+@dataclass(frozen=True)
+class SeedComparison:
+    """Mean(x) against mean(y) over strata (datasets) with the runs as the independent units: each side's level
+    the mean over strata of its runs' mean score there (a run's score on a stratum: its mean over that stratum's
+    tasks), so it equals rliable's mean aggregate of the pooled matrix; their difference with a 95% t CI; x's
+    relative change x / y - 1 with Fieller's 95% CI (None when y's level is not clearly above 0: the ratio's
+    interval is then unbounded)."""
+
+    x: float
+    y: float
+    difference: Estimate
+    relative: Estimate | None
+    freedom: float | None  # Welch-Satterthwaite degrees of freedom of the difference
+
+
+def _contrast_parts(groups, paired: bool, weight: float) -> list[tuple[float, int]]:
+    """(variance, degrees of freedom) of each independent piece of mean(x) - weight * mean(y) over strata."""
+    k = len(groups)
+    if paired:
+        return [(np.var(x - weight * y, ddof=1) / len(x) / k ** 2, len(x) - 1) for x, y in groups]
+    return [part for x, y in groups for part in ((np.var(x, ddof=1) / len(x) / k ** 2, len(x) - 1),
+                                                 (weight ** 2 * np.var(y, ddof=1) / len(y) / k ** 2, len(y) - 1))]
+
+
+def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: bool) -> SeedComparison:
+    """The seed-level test of a pooled comparison. `groups`: one (x, y) per stratum, each one score per run
+    (`paired`: the same runs scored two ways, x[i] and y[i] the same run). The difference of the levels is a sum
+    of independent per-stratum estimates, each with its runs' variance (Welch's two-sample one, or the paired
+    differences'), so its 95% interval is Student's t with Welch-Satterthwaite's degrees of freedom; over one
+    stratum it is Welch's t test (scipy's ttest_ind) or the paired t test (ttest_rel) exactly. The relative
+    change's interval is Fieller's for the ratio of the levels (the set of ratios r for which
+    mean(x) - r * mean(y) = 0 is not rejected), with the degrees of freedom of that contrast at the estimate.
+    Where the bootstrap over 3 seeds spans only their range (~75% coverage), this covers ~95%
+    (tests/test_stats.py)."""
+    from scipy.stats import t
+
+    groups = [(np.asarray(x, float), np.asarray(y, float)) for x, y in groups]
+    if not groups:
+        raise ConfigError("a comparison over seeds needs at least one dataset")
+    for x, y in groups:
+        if min(len(x), len(y)) < 2:
+            raise ConfigError("a comparison over seeds needs two runs or more on each side of every dataset")
+        if paired and len(x) != len(y):
+            raise ConfigError(f"a paired comparison needs the same runs for both (got {len(x)} and {len(y)})")
+    a = float(np.mean([x.mean() for x, _ in groups]))
+    b = float(np.mean([y.mean() for _, y in groups]))
+    low, high, freedom = satterthwaite_interval(a - b, _contrast_parts(groups, paired, 1.0))
+    difference = Estimate(a - b, float(low), float(high))
+    freedom = None if freedom is None else float(freedom)
+    if b <= 0:
+        return SeedComparison(a, b, difference, None, freedom)
+    q = a / b
+    parts = _contrast_parts(groups, paired, q)
+    total = sum(v for v, _ in parts)
+    if total == 0:
+        return SeedComparison(a, b, difference, Estimate(q - 1, q - 1, q - 1), freedom)
+    crit = float(t.ppf(0.975, total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0))) ** 2
+    # Fieller: (a - r b)^2 <= crit * (var_a - 2 r cov + r^2 var_b), a quadratic in r, with each variance and the
+    # covariance (paired runs only) of the levels read off their runs.
+    k = len(groups)
+    var_a = sum(np.var(x, ddof=1) / len(x) for x, _ in groups) / k ** 2
+    var_b = sum(np.var(y, ddof=1) / len(y) for _, y in groups) / k ** 2
+    cov = sum(np.cov(x, y, ddof=1)[0, 1] / len(x) for x, y in groups) / k ** 2 if paired else 0.0
+    qa, qb, qc = b * b - crit * var_b, a * b - crit * cov, a * a - crit * var_a
+    if qa <= 0 or qb * qb - qa * qc < 0:  # y's level not clearly above 0: the ratio is unbounded
+        return SeedComparison(a, b, difference, None, freedom)
+    root = math.sqrt(qb * qb - qa * qc)
+    relative = Estimate(q - 1, float((qb - root) / qa - 1), float((qb + root) / qa - 1))
+    return SeedComparison(a, b, difference, relative, freedom)
+
+
 def compare_iqm(x: np.ndarray, y: np.ndarray, paired: bool, reps: int = 2_000, seed: int = 0) -> Comparison:
     """IQM(x) - IQM(y) and IQM(x) / IQM(y) - 1 for (runs, tasks) matrices over the same tasks. Runs are
     resampled within each task; `paired` (the same runs scored two ways, e.g. clean and attacked) resamples the
