@@ -25,8 +25,10 @@ DROP = {"clean": 0.0, "random": 5.0, "actor": 15.0, "critic": 25.0, "robust_crit
 def _score(job: TrainJob, attack: str) -> float:
     """Undefended: each attack lowers the score by a fixed amount, in the paper's order. The actor defense keeps
     half of it (and +3 clean); the critic defense keeps 70% on medium-expert, loses 15 more on the other types
-    (no gain there) and is 10 lower clean."""
-    base = 50 + 4 * NINE.index(job.dataset) + 3 * job.seed
+    (no gain there) and is 10 lower clean. A seed's own level, shared by all its scores, spreads more on each
+    environment in turn (hopper, halfcheetah, walker2d), so each dataset's seeds have their own variance and a
+    test that mixed the datasets' columns would give other intervals."""
+    base = 50 + 4 * NINE.index(job.dataset) + (2 + NINE.index(job.dataset) // 3) * job.seed
     drop = DROP[attack]
     if job.defense == "actor":
         return base + 3 if attack == "clean" else base - 0.5 * drop
@@ -37,13 +39,16 @@ def _score(job: TrainJob, attack: str) -> float:
     return base - drop
 
 
-def _fill(path, jobs) -> None:
+def _fill(path, jobs, score_of=_score, skip=lambda job, attack: False) -> None:
+    """A real store of finished runs scored by `score_of`; `skip(job, attack)`: an evaluation not recorded."""
     store = Store(path)
     store.add_jobs("claims", jobs)
     while (job := store.claim()) is not None:
         for attack in DROP:
+            if skip(job, attack):
+                continue
             eps = 0.0 if attack == "clean" else 0.05
-            score = _score(job, attack)
+            score = score_of(job, attack)
             store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
         store.finish(job.key, 10.0, 100.0, "nowhere")
     store.close()
@@ -187,6 +192,43 @@ def test_one_run_per_dataset_gives_no_verdict(tmp_path):
     assert any("claim 5" in line for line in checked["not_checked"])  # no critic defense in this store
 
 
+def test_the_verdict_is_the_test_over_seeds_not_the_iqm_bootstrap(tmp_path):
+    """The actor defense +4 under every attack on hopper's datasets, each seed 8 points from the next on all its
+    scores: the bootstrap resamples each task's runs on their own, as if the seeds' levels were not shared across
+    tasks, and its CI clears 0; over seeds (the independent units) the CI holds 0, and so the verdict is
+    inconclusive."""
+    def score_of(job, attack):
+        return 50 + 4 * NINE.index(job.dataset) + 8 * job.seed - DROP[attack] + 4 * (job.defense == "actor")
+
+    hopper = [d for d in NINE if d.startswith("hopper")]
+    jobs = [TrainJob("td3bc", d, defense, defense if defense != "none" else "", float(defense != "none"), s, 1000)
+            for defense in ("none", "actor") for d in hopper for s in SEEDS]
+    _fill(tmp_path / "results.sqlite", jobs, score_of)
+    checked = report_claims.check(report_data.collect(tmp_path / "results.sqlite"), 500)
+    row = next(r for c in checked["claims"] for r in c["rows"] if r["comparison"] == "actor defense vs TD3+BC, under attack")
+    assert row["difference"]["value"] == pytest.approx(4.0) and row["difference"]["low"] > 0  # the bootstrap: "shown"
+    seeds = row["seeds"]["difference"]
+    assert seeds["value"] == pytest.approx(4.0) and seeds["low"] < 0 < seeds["high"]
+    assert row["verdict"] == "inconclusive"
+
+
+def test_a_run_missing_an_evaluation_is_left_out_not_paired_with_another(tmp_path):
+    """Seed 1 of hopper-expert has no critic-attack evaluation: the paired rows compare seeds 0 and 2 with
+    themselves (a constant drop of 25: no width), where pairing by position would set seed 1's clean score
+    against seed 2's attacked one."""
+    jobs = [TrainJob("td3bc", "hopper-expert", "none", "", 0.0, s, 1000) for s in SEEDS]
+    _fill(tmp_path / "results.sqlite", jobs, skip=lambda job, attack: job.seed == 1 and attack == "critic")
+    data = report_data.collect(tmp_path / "results.sqlite")
+    cells = data.cells[report_claims._td3bc_methods(data)["none"]]
+    both = report_data.pooled_matrix(cells, ["clean", "critic@0.05"], ["hopper-expert"])
+    by_seed = {j.seed: j for j in jobs}
+    assert both.tolist() == [[_score(by_seed[s], "clean"), _score(by_seed[s], "critic")] for s in (0, 2)]
+    rows = {r["comparison"]: r for c in report_claims.check(data, 200)["claims"] for r in c["rows"]}
+    assert rows["critic vs clean"]["runs"] == [2, 2]
+    assert rows["critic vs clean"]["seeds"]["difference"] == pytest.approx({"value": -25.0, "low": -25.0, "high": -25.0})
+    assert rows["random vs clean"]["runs"] == [3, 3]  # the other evaluations keep all three runs
+
+
 def test_compare_iqm_against_its_definition():
     rng = np.random.default_rng(0)
     y = rng.normal(50, 5, (5, 4))
@@ -211,9 +253,9 @@ def test_verdict_rules():
     assert _direction(e(3, 1, 5), "lower") == "not reproduced"
     assert _direction(e(-1, -4, 2), "lower") == "inconclusive"
     assert _direction(e(3, 1, 5), "higher") == "reproduced"
-    gain = stats.Comparison(55, 50, e(5, 1, 9), e(0.1, 0.02, 0.18))
-    flat = stats.Comparison(50, 50, e(0, -3, 0.5), e(0.0, -0.06, 0.01))
-    unclear = stats.Comparison(51, 50, e(1, -3, 5), e(0.02, -0.06, 0.1))
+    gain = stats.SeedComparison(55, 50, e(5, 1, 9), e(0.1, 0.02, 0.18), 4.0)
+    flat = stats.SeedComparison(50, 50, e(0, -3, 0.5), e(0.0, -0.06, 0.01), 4.0)
+    unclear = stats.SeedComparison(51, 50, e(1, -3, 5), e(0.02, -0.06, 0.1), 4.0)
     assert (_no_gain(gain), _no_gain(flat), _no_gain(unclear)) == ("not reproduced", "reproduced", "inconclusive")
     assert combine(["reproduced", "reproduced"]) == "reproduced"
     assert combine(["reproduced", "inconclusive"]) == "inconclusive"

@@ -32,7 +32,8 @@ Written:
     learning_curves.png      clean score against training step (when the sweep recorded curves)
     paper_comparison.md      the store against the paper's reported numbers, cell by cell (report_paper.py)
     claims.md                each claim of the paper's Section 5 about TD3+BC, reproduced / not reproduced /
-                             inconclusive by bootstrap CIs, with the rule of each verdict (report_claims.py)
+                             inconclusive by CIs over seeds (the IQMs' bootstrap CIs beside them), with the rule
+                             of each verdict (report_claims.py)
     summary.json             every number above, and the protocol every table and figure states
 """
 
@@ -46,7 +47,7 @@ from orad import fileio, paper, stats
 from orad.errors import ConfigError
 from orad.report_data import (  # noqa: F401 (also re-exported: orad.report is where users look)
     MIN_RUNS, PAPER_EPS, TITLES, WORST, Collected, _aggregate, _profile_matrices, _rows_table, collect,
-    dataset_type, evaluation_name, method_name, protocol_caption, score_matrix)
+    dataset_type, evaluation_name, method_name, pooled_matrix, protocol_caption, score_matrix)
 
 
 # Every file a report can write. A figure with nothing to show is not written, so these are removed first: a
@@ -211,11 +212,9 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
     for dataset in datasets:
         entry = {}
         for label, names in (("clean", ["clean"]), ("attacked", attacks)):
-            xs = [score_matrix(data.cells[m], n, [dataset]) for n in names]
-            ys = [score_matrix(data.cells[base], n, [dataset]) for n in names]
-            if not names or any(v is None for v in xs + ys):
+            x, y = pooled_matrix(data.cells[m], names, [dataset]), pooled_matrix(data.cells[base], names, [dataset])
+            if x is None or y is None:  # a row of each is one run: its mean over the tasks is that seed's score
                 continue
-            x, y = np.concatenate(xs, axis=1), np.concatenate(ys, axis=1)
             c = stats.compare_iqm(x, y, paired=False, reps=reps)
             entry[label] = {"x": c.x, "y": c.y, "difference": c.difference.as_dict(), "runs": [len(x), len(y)],
                             "shown": _shown(c.difference, min(len(x), len(y)))}

@@ -69,7 +69,7 @@ def paper_same_datasets(x: tuple[str, tuple[str, ...]], y: tuple[str, tuple[str,
                         datasets: list[str]) -> float | None:
     """The paper's relative change of x over y from its appendix means over `datasets`: each side a
     (defense, evaluations) pair, its level the mean over those datasets and evaluations (pooled attacks
-    weigh each attack x dataset equally, as orad's pooled IQM does). None when the appendix lacks a dataset."""
+    weigh each attack x dataset equally, as orad's level over seeds does). None when the appendix lacks a dataset."""
     def level(defense: str, evaluations: tuple[str, ...]) -> float | None:
         means = paper.appendix_mean(defense, datasets)
         return None if means is None else sum(means[e] for e in evaluations) / len(evaluations)
@@ -154,16 +154,19 @@ def check(data: Collected, reps: int) -> dict:
 
     p = text["attacks"]
     nine = have(methods["none"])
-    clean = score_matrix(base, "clean", nine) if nine else None
+
+    def paired(a, b):  # the undefended runs under evaluations a and b, row by row the same runs
+        both = pooled_matrix(base, [a, b], nine)
+        return (None, None) if both is None else (both[:, :len(nine)], both[:, len(nine):])
+
     claim(1, "every attack lowers TD3+BC's score", [
-        row(f"{a} vs clean", score_matrix(base, evaluation_name(a, eps), nine), clean, True, "lower",
+        row(f"{a} vs clean", *paired(evaluation_name(a, eps), "clean"), True, "lower",
             p[a] / p["clean"] - 1, nine, (("none", (a,)), ("none", ("clean",))))
         for a in ("random", "actor", "critic", "robust_critic")] if nine else [])
     order = ("robust_critic", "critic", "actor", "random")  # strongest first: lowest score first
     claim(2, "attack strength: robust critic > critic > actor > random", [
-        row(f"{a} vs {b}", score_matrix(base, evaluation_name(a, eps), nine),
-            score_matrix(base, evaluation_name(b, eps), nine), True, "lower", p[a] / p[b] - 1, nine,
-            (("none", (a,)), ("none", (b,))))
+        row(f"{a} vs {b}", *paired(evaluation_name(a, eps), evaluation_name(b, eps)), True, "lower",
+            p[a] / p[b] - 1, nine, (("none", (a,)), ("none", (b,))))
         for a, b in zip(order, order[1:])] if nine else [])
 
     u, stated = text["under_attack"], text["under_attack_stated_change"]

@@ -22,7 +22,7 @@ from orad.experiments.store import Store
 
 TITLES = {name: algo.title for name, algo in ALGORITHMS.items()}  # in the registry's order
 PAPER_EPS = 0.05
-MIN_RUNS = 2  # fewer runs per dataset than this: a bootstrap has no spread, so no CI and no verdict from one
+MIN_RUNS = 2  # fewer runs per dataset than this: no spread over runs, so no CI and no verdict from one
 
 
 def method_name(config: dict) -> str:
@@ -346,27 +346,27 @@ def _profile_matrices(data, methods: list[str]) -> dict:
 
 
 def pooled_matrix(cells: dict, evaluations: list[str], datasets: list[str]) -> np.ndarray | None:
-    """(runs, evaluations x datasets) scores of one method, each (evaluation, dataset) a task; None when one
-    of them is missing."""
-    parts = [score_matrix(cells, e, datasets) for e in evaluations]
-    if not parts or any(p is None for p in parts):
+    """(runs, evaluations x datasets) scores of one method, each (evaluation, dataset) a task, the columns
+    evaluation by evaluation over `datasets` (column j is dataset j % len(datasets)); None when a dataset has no
+    run with every evaluation. Row i of a dataset's columns is one run: per dataset the seeds holding every
+    evaluation, lowest first, as many as the dataset with the fewest has. So a run's scores can be averaged over
+    its columns, and two blocks of columns compared run by run (paired)."""
+    seeds = []
+    for dataset in datasets:
+        scores = cells[dataset].scores if dataset in cells else {}
+        if not evaluations or any(not scores.get(e) for e in evaluations):
+            return None
+        seeds.append(sorted(set.intersection(*(set(scores[e]) for e in evaluations))))
+    runs = min(len(s) for s in seeds) if seeds else 0
+    if runs == 0:
         return None
-    runs = min(p.shape[0] for p in parts)
-    return np.concatenate([p[:runs] for p in parts], axis=1)
+    return np.array([[cells[d].scores[e][s[i]] for e in evaluations for d, s in zip(datasets, seeds)]
+                     for i in range(runs)])
 
 
 def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
     """(seeds, datasets) scores of one method, or None when a dataset lacks this evaluation."""
-    columns = []
-    for dataset in datasets:
-        seeds = cells[dataset].scores.get(evaluation) if dataset in cells else None
-        if not seeds:
-            return None
-        columns.append([seeds[s] for s in sorted(seeds)])
-    runs = min(len(c) for c in columns)
-    if runs == 0:
-        return None
-    return np.array([c[:runs] for c in columns]).T
+    return pooled_matrix(cells, [evaluation], datasets)
 
 
 _AGGREGATES: dict = {}
