@@ -104,7 +104,8 @@ def test_a_defense_row_over_seeds_is_welchs_test_per_dataset_combined(claims):
     freedom = sum(pieces) ** 2 / sum(p ** 2 / 2 for p in pieces)
     half = scipy_stats.t.ppf(0.975, freedom) * np.sqrt(sum(pieces))
     centre = np.mean([x.mean() - y.mean() for x, y in groups])
-    assert expert["seeds"]["difference"] == pytest.approx({"value": centre, "low": centre - half, "high": centre + half})
+    assert expert["seeds"]["difference"] == pytest.approx(
+        {"value": centre, "low": centre - half, "high": centre + half})
     assert expert["seeds"]["freedom"] == pytest.approx(freedom)
     # On one dataset it is Welch's test itself.
     welch = scipy_stats.ttest_ind(*groups[0], equal_var=False).confidence_interval(0.95)
@@ -205,7 +206,8 @@ def test_the_verdict_is_the_test_over_seeds_not_the_iqm_bootstrap(tmp_path):
             for defense in ("none", "actor") for d in hopper for s in SEEDS]
     _fill(tmp_path / "results.sqlite", jobs, score_of)
     checked = report_claims.check(report_data.collect(tmp_path / "results.sqlite"), 500)
-    row = next(r for c in checked["claims"] for r in c["rows"] if r["comparison"] == "actor defense vs TD3+BC, under attack")
+    row = next(r for c in checked["claims"] for r in c["rows"]
+               if r["comparison"] == "actor defense vs TD3+BC, under attack")
     assert row["difference"]["value"] == pytest.approx(4.0) and row["difference"]["low"] > 0  # the bootstrap: "shown"
     seeds = row["seeds"]["difference"]
     assert seeds["value"] == pytest.approx(4.0) and seeds["low"] < 0 < seeds["high"]
@@ -225,7 +227,8 @@ def test_a_run_missing_an_evaluation_is_left_out_not_paired_with_another(tmp_pat
     assert both.tolist() == [[_score(by_seed[s], "clean"), _score(by_seed[s], "critic")] for s in (0, 2)]
     rows = {r["comparison"]: r for c in report_claims.check(data, 200)["claims"] for r in c["rows"]}
     assert rows["critic vs clean"]["runs"] == [2, 2]
-    assert rows["critic vs clean"]["seeds"]["difference"] == pytest.approx({"value": -25.0, "low": -25.0, "high": -25.0})
+    assert rows["critic vs clean"]["seeds"]["difference"] == pytest.approx(
+        {"value": -25.0, "low": -25.0, "high": -25.0})
     assert rows["random vs clean"]["runs"] == [3, 3]  # the other evaluations keep all three runs
 
 
