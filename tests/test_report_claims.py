@@ -80,6 +80,8 @@ def test_attack_claims_follow_the_known_drops_and_carry_the_papers_numbers(claim
     assert seeds["difference"] == pytest.approx({"value": -25.0, "low": -25.0, "high": -25.0})
     # The level over seeds: the mean over datasets of the seeds' mean there (all datasets have 3 seeds: the mean).
     assert seeds["x"] == pytest.approx(np.mean([_score(j, "critic") for j in undefended]))
+    rel = seeds["relative"]  # printed to a tenth of a percent, so the +2% of the 'no gain' rule can be checked
+    assert f"| {100 * rel['value']:+.1f}% [{100 * rel['low']:+.1f}%, {100 * rel['high']:+.1f}%] |" in text
     assert critic["paper_change"] == pytest.approx(37 / 87 - 1)
     assert (critic["datasets"], critic["of"], critic["runs"]) == (9, 9, [3, 3])
     assert [r["comparison"] for r in two["rows"]] == ["robust_critic vs critic", "critic vs actor", "actor vs random"]

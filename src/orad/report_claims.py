@@ -231,6 +231,11 @@ def _number(value: float) -> str:
     return f"{value:.1f}"
 
 
+def _percent_tenths(change: float) -> str:
+    """The relative change over seeds to a tenth of a percent: its 'no gain' rule compares it with +2%."""
+    return f"{100 * change:+.1f}%"
+
+
 def _yes_no(inside: bool | None) -> str:
     return "-" if inside is None else ("yes" if inside else "no")
 
@@ -276,7 +281,7 @@ def render(checked: dict, data: Collected) -> str:
             expects = {"lower": "x < y", "higher": "x > y", NULL_CLAIM: "x not above y"}[r["expects"]]
             cells = [r["comparison"], expects,
                      _number(seeds["x"]) if seeds else "-", _number(seeds["y"]) if seeds else "-",
-                     _interval(seeds.get("difference")), _interval(seeds.get("relative"), percent),
+                     _interval(seeds.get("difference")), _interval(seeds.get("relative"), _percent_tenths),
                      _number(r["x"]), _number(r["y"]), _interval(r["difference"]), _interval(r["relative"], percent),
                      percent(r["paper_change"]), _yes_no(r["paper_inside"]),
                      percent(r["paper_same_datasets"]), _yes_no(r["paper_same_inside"]),
