@@ -203,19 +203,10 @@ def satterthwaite_interval(centre: float, parts: list[tuple[float, int]]) -> tup
 
 
 def welch_difference(x: np.ndarray, y: np.ndarray) -> Estimate:
-    """mean(x) - mean(y) with Welch's 95% t CI (scipy's), x and y one score per run (e.g. a seed's mean over
-    tasks): the small-sample test with the runs as the independent units, where a bootstrap over 3 runs only
-    spans their range. No spread on either side: a point."""
-    from scipy.stats import ttest_ind
-
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    if min(len(x), len(y)) < 2:
-        raise ConfigError("Welch's interval needs two runs or more on each side")
-    difference = float(x.mean() - y.mean())
-    if np.ptp(x) == 0 and np.ptp(y) == 0:
-        return Estimate(difference, difference, difference)
-    low, high = ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
-    return Estimate(difference, float(low), float(high))
+    """mean(x) - mean(y) with Welch's 95% t CI, x and y one score per run (e.g. a seed's mean over tasks): the
+    small-sample test with the runs as the independent units, where a bootstrap over 3 runs only spans their
+    range. No spread on either side: a point. The one-dataset case of `compare_over_seeds`."""
+    return compare_over_seeds([(x, y)], paired=False).difference
 
 
 @dataclass(frozen=True)
