@@ -231,9 +231,8 @@ def _number(value: float) -> str:
     return f"{value:.1f}"
 
 
-def _percent_tenths(change: float) -> str:
-    """The relative change over seeds to a tenth of a percent: its 'no gain' rule compares it with +2%."""
-    return f"{100 * change:+.1f}%"
+def _percent_tenths(change: float) -> str:  # the 'no gain' rule compares the change over seeds with +2%
+    return percent(change, digits=1)
 
 
 def _yes_no(inside: bool | None) -> str:

@@ -387,9 +387,9 @@ def _aggregate(cells: dict, evaluation: str, datasets: list[str], reps: int) -> 
 NO_CHANGE = 0.02  # a relative change under 2% either way counts as none (verdicts on directions and on gains)
 
 
-def percent(change: float | None) -> str:
-    """A relative change as the report prints it (+11%), '-' where there is none."""
-    return "-" if change is None else f"{100 * change:+.0f}%"
+def percent(change: float | None, digits: int = 0) -> str:
+    """A relative change as the report prints it (+11%; digits=1: +10.8%), '-' where there is none."""
+    return "-" if change is None else f"{100 * change:+.{digits}f}%"
 
 
 def _rows_table(header: list[str], rows: list[list[str]], markdown: bool, caption: str) -> str:
