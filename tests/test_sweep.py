@@ -174,6 +174,11 @@ def test_status_shows_where_each_running_job_stands_from_its_run_directory(local
     assert run_progress(copy, run, stored) == "robust critic's Q_R fit: chunk 3 of 10 done"
     partial.write_bytes(b"cut short")  # caught while being written
     assert run_progress(copy, run, stored) == "robust critic's Q_R fit: in progress"
+    partial.unlink()  # a fit started, its first chunk not saved yet
+    assert run_progress(copy, run, stored) == (f"robust critic's Q_R fit: examining the policy, then chunk 1 "
+                                               f"({stored} evaluations stored)")
+    (partial.parent / "qr_test_seed0.json").write_text("{}")  # a finished fit: the evaluations go on
+    assert run_progress(copy, run, stored) == f"evaluating: {stored} evaluations stored"
     shutil.rmtree(partial.parent)
     last = [r for r in RunDir.at(folder).read_metrics() if "steps_per_s" in r][-1]
     RunDir.at(folder).result_file.unlink()  # as while it trains

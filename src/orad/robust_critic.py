@@ -357,6 +357,7 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
             log(f"warning: {err}; fitting Q_R again")
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
         f"{config.fit_steps} TD steps (cached in {path.parent})")
+    path.parent.mkdir(parents=True, exist_ok=True)  # before the first chunk: `orad sweep --status` reads it
     buffers = collect(policy, config, seed)
     digest = _buffer_digest(buffers)
     per_chunk = max(1, config.fit_steps // FIT_CHUNKS)

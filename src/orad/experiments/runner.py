@@ -35,9 +35,10 @@ def runs_dir(store_path: Path) -> Path:
 
 def run_progress(store_path: Path, run: dict, evaluations: int) -> str:
     """Where a running job stands, read from its run directory (read-only, beside the worker writing it):
-    'training: step 35000 of 100000 (44 updates/s)', 'robust critic's Q_R fit: chunk 6 of 10', or
-    'evaluating: 5 evaluations stored'. A run directory on another host (a Ray cluster's) is not read here;
-    without a run directory it says whether the job is being prepared here, runs elsewhere, or lost its worker."""
+    'training: step 35000 of 100000 (44 updates/s)', 'robust critic's Q_R fit: chunk 6 of 10 done' (before its
+    first chunk is saved: 'examining the policy, then chunk 1'), or 'evaluating: 5 evaluations stored'. A run
+    directory on another host (a Ray cluster's) is not read here; without a run directory it says whether the
+    job is being prepared here, runs elsewhere, or lost its worker."""
     from orad import checkpoint
     from orad.errors import RunDirError
 
@@ -57,12 +58,15 @@ def run_progress(store_path: Path, run: dict, evaluations: int) -> str:
         if not rows:
             return f"training: starting (compiling, or resuming from its checkpoint) of {steps} steps"
         return f"training: step {rows[-1]['step']} of {steps} ({rows[-1]['steps_per_s']:.0f} updates/s)"
-    for partial in sorted((folder / "robust_critic").glob("*.partial.msgpack")):
+    fits = folder / "robust_critic"
+    for partial in sorted(fits.glob("*.partial.msgpack")):
         try:
             meta = checkpoint.read_meta(partial)
             return f"robust critic's Q_R fit: chunk {meta['done']} of {meta['chunks']} done"
         except (RunDirError, KeyError, OSError):  # being written at this moment, or left damaged
             return "robust critic's Q_R fit: in progress"
+    if fits.is_dir() and not any(fits.glob("*.json")):  # the folder is made when a fit starts, its record last
+        return f"robust critic's Q_R fit: examining the policy, then chunk 1 ({evaluations} evaluations stored)"
     return f"evaluating: {evaluations} evaluations stored"
 
 
