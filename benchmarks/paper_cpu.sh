@@ -8,9 +8,11 @@
 # writes a consistent copy (SQLite's online backup, safe while the sweep writes) to
 # docs/results/paper-cpu/results.sqlite and then the report made from it, so the committed store and report
 # always belong together (`make check-results`, run by CI, regenerates the report and compares it byte for
-# byte). On a machine without the live store, the sweep starts from the committed copy: finished runs are kept,
-# runs that were in flight start again from step 0, and their stored evaluations are made again unless they are of
-# the very policy the new training gives (each evaluation names its policy's digest).
+# byte), and beside them docs/results/paper-cpu/in_flight/: the runs in flight whose training is done (policy,
+# records, Q_R fit in progress; src/orad/experiments/carry.py). On a machine without the live store, the sweep
+# starts from the committed copy: finished runs are kept, carried runs go on with their policy and fit, other
+# runs in flight start again from step 0, and their stored evaluations are made again unless they are of the very
+# policy the new training gives (each evaluation names its policy's digest).
 set -u
 cd "$(dirname "$0")/.."
 live=runs/sweeps/paper-cpu/results.sqlite
@@ -29,6 +31,8 @@ dst.execute("PRAGMA journal_mode=DELETE")
 dst.close(); src.close()
 os.replace(copy + ".tmp", copy)
 PY
+  # runs in flight whose training is done travel with the store (orad/experiments/carry.py)
+  .venv/bin/python -m orad.experiments.carry pack "$copy" "$(dirname "$live")/runs" "$folder/in_flight" || exit 1
   .venv/bin/orad report "$copy" --out "$folder" || exit 1
   .venv/bin/python - "$copy" <<'PY'
 import sys
@@ -43,7 +47,10 @@ fi
 
 cores=${1:-1}
 case "$cores" in ''|*[!0-9]*) echo "usage: bash benchmarks/paper_cpu.sh [CORES | publish]" >&2; exit 2;; esac
-if [ ! -f "$live" ] && [ -f "$copy" ]; then cp "$copy" "$live"; echo "live store started from $copy"; fi
+if [ ! -f "$live" ] && [ -f "$copy" ]; then
+  cp "$copy" "$live"; echo "live store started from $copy"
+  .venv/bin/python -m orad.experiments.carry unpack "$folder/in_flight" "$(dirname "$live")/runs" || exit 1
+fi
 last=$(( $(nproc) - 1 )); first=$(( last - cores + 1 ))
 # The order (it changes no number): the halfcheetah-expert actor-defense cell, started 2026-12-18, then every
 # TD3+BC run on walker2d (the paper's Table 1 and the lambda panel), then the rest in the preset's order.

@@ -237,14 +237,16 @@ def test_attack_config_is_frozen():
 
 @pytest.mark.slow
 def test_robust_critic_is_fitted_once_then_read_from_the_cache(trained_run):
-    from orad.robust_critic import cache_file, robust_critic_params
+    from orad.robust_critic import cache_file, examination_file, robust_critic_params
 
     policy = orad.load_policy(trained_run)
     config = RobustCriticConfig(transitions=400, episodes=2, fit_steps=100)
     messages = []
     first, info = robust_critic_params(policy, trained_run, config, log=messages.append)
-    assert messages[0].startswith("robust critic: examining") and cache_file(trained_run, config, 0).is_file()
-    assert messages[1:] == [m for m in messages[1:] if " TD steps, relative TD error " in m]  # its progress
+    assert messages[0].startswith("robust critic: fitting Q_R, 100 TD steps")
+    assert messages[1].startswith("robust critic: examining") and cache_file(trained_run, config, 0).is_file()
+    assert messages[2:] == [m for m in messages[2:] if " TD steps, relative TD error " in m]  # its progress
+    assert not examination_file(trained_run, config, 0).exists()  # kept only while the fit is in progress
     assert messages[-1].startswith("robust critic: 100/100 TD steps")
     fitted = len(messages)
     second, _ = robust_critic_params(policy, trained_run, config, log=messages.append)

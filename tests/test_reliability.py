@@ -28,7 +28,7 @@ from hypothesis import strategies as st
 
 import orad
 from conftest import ROOT, run_cli
-from orad import cli
+from orad import checkpoint, cli
 from orad.attacks import AUXILIARIES
 from orad.errors import OradError
 from orad.experiments import spec as spec_module
@@ -119,8 +119,9 @@ def test_a_q_r_fit_killed_between_its_chunks_or_its_cache_files_resumes_to_the_u
                 "--rc-episodes", "2", "--rc-fit-steps", "100", "--json")
 
     _killed_at("robust_critic.after_chunk:4", *robust(killed))
-    (partial,) = (killed / "robust_critic").iterdir()
-    assert partial.name.endswith(".partial.msgpack")
+    examination, partial = sorted((killed / "robust_critic").iterdir())
+    assert partial.name.endswith(".partial.msgpack") and examination.name.endswith(".examination.msgpack")
+    saved_examination = examination.read_bytes()
     damaged = tmp_path / "damaged"  # the same state with one byte flipped: refused, and the fit starts again
     subprocess.run(["cp", "-r", str(killed), str(damaged)], check=True)
     flipped = bytearray((damaged / "robust_critic" / partial.name).read_bytes())
@@ -128,6 +129,8 @@ def test_a_q_r_fit_killed_between_its_chunks_or_its_cache_files_resumes_to_the_u
     (damaged / "robust_critic" / partial.name).write_bytes(bytes(flipped))
     again = _killed_at("robust_critic.between_files", *robust(killed))
     assert "resuming the fit from 40/100 TD steps" in again.stderr, again.stderr
+    # on the examination it was made on, read back, not made again (another machine might make another one)
+    assert "examination is read from" in again.stderr and "examining the policy" not in again.stderr
     assert "50/100 TD steps" in again.stderr and "30/100 TD steps" not in again.stderr  # only the chunks left
     code, err = _main(robust(killed))
     assert code == 0 and "resuming the fit from 90/100 TD steps" in err, err
@@ -135,11 +138,21 @@ def test_a_q_r_fit_killed_between_its_chunks_or_its_cache_files_resumes_to_the_u
     assert _main(robust(killed))[0] == 0 and json.loads(_main.out)["results"] == resumed  # from the cache
     assert _main(robust(whole))[0] == 0
     assert json.loads(_main.out)["results"] == resumed
-    (cache,) = (killed / "robust_critic").glob("*.msgpack")  # the partial file is gone
+    (cache,) = (killed / "robust_critic").glob("*.msgpack")  # the partial file and the examination are gone
     assert cache.read_bytes() == (whole / "robust_critic" / cache.name).read_bytes()
     assert cache.with_suffix(".json").read_text() == (whole / "robust_critic" / cache.with_suffix(".json").name).read_text()
     code, err = _main(robust(damaged))
     assert code == 0 and "cannot be resumed" in err and "fitting from the start" in err and "10/100 TD steps" in err, err
+    # an examination that names another policy (a run directory trained again) is not used: examined anew
+    foreign = tmp_path / "foreign" / "robust_critic"
+    subprocess.run(["cp", "-r", str(whole), str(foreign.parent)], check=True)
+    subprocess.run(["rm", "-rf", str(foreign), str(foreign.parent / "attacks")], check=True)
+    foreign.mkdir()
+    checkpoint.save(foreign / examination.name, checkpoint._restore(saved_examination, "saved")["state"],
+                    {"policy": "another policy"})
+    code, err = _main(robust(foreign.parent))
+    assert code == 0 and "is not used (it is of another policy)" in err and "examining the policy" in err, err
+    assert json.loads(_main.out)["results"] == resumed
     assert json.loads(_main.out)["results"] == resumed
     assert (damaged / "robust_critic" / cache.name).read_bytes() == cache.read_bytes()
 

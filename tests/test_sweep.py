@@ -269,6 +269,79 @@ def test_scores_of_another_policy_are_made_again_never_mixed_with_this_ones(loca
     assert {c: v for c, v in after.items() if c not in redone} == {c: v for c, v in before.items() if c not in redone}
 
 
+def test_a_run_carried_to_another_machine_after_its_training_goes_on_with_its_policy_on_that_machines_data(
+        small_dataset_path, tmp_path):
+    """What benchmarks/paper_cpu.sh does between sessions: `carry pack` copies each run in flight whose training
+    is done (never one still training, never a checkpoint); on the next machine, whose build of the named
+    dataset has other bytes (another CPU type's last bits: here one reward changed), `carry unpack` puts it back
+    and the sweep evaluates that policy without training it again: its stored evaluations kept, the others made
+    of the same policy (the same scores), its record naming the data it trained on."""
+    import shutil
+
+    import h5py
+
+    from orad.experiments import carry
+    from orad.policy import load_policy
+
+    def home_with(name: str, reward_shift: float) -> dict:  # a cache holding a build of hopper-medium
+        datasets = tmp_path / name / "datasets"
+        datasets.mkdir(parents=True)
+        shutil.copy(small_dataset_path, datasets / "hopper-medium.hdf5")
+        with h5py.File(datasets / "hopper-medium.hdf5", "r+") as f:
+            f["rewards"][0] += reward_shift
+        return {"ORAD_HOME": str(tmp_path / name)}
+
+    spec = tmp_path / "named.toml"
+    spec.write_text(SPEC.format(dataset="hopper-medium").replace('["none", "actor"]', '["none"]').replace(
+        '"random"]', '"random", "robust_critic"]') + "[eval.robust_critic]\ntransitions = 300\nepisodes = 2\n"
+        "fit_steps = 50\n")
+    before, after = tmp_path / "before" / "results.sqlite", tmp_path / "after" / "results.sqlite"
+    done = run_cli("sweep", str(spec), "--store", str(before), "--workers", "1", env=home_with("home1", 0.0))
+    assert done.returncode == 0, done.stderr
+    query = ("SELECT label, attack, eps, normalized_mean, evals.wall_clock_s, policy FROM evals "
+             "JOIN runs ON runs.key = evals.run_key")
+    with sqlite3.connect(before) as db:
+        first = {(label, a, e): (score, wall, p) for label, a, e, score, wall, p in db.execute(query)}
+        keys = dict(db.execute("SELECT label, key FROM runs"))
+        trained, cut = keys["td3bc/hopper-medium/seed0"], keys["td3bc/hopper-medium/seed1"]
+        # the machine stops: seed 0 in its evaluations (two made), seed 1 still training (no result yet)
+        db.execute("UPDATE runs SET status='running', worker='vm@gone:1', heartbeat=0, started=0 WHERE key IN (?, ?)",
+                   (trained, cut))
+        db.execute("DELETE FROM evals WHERE run_key=? AND attack IN ('random', 'robust_critic')", (trained,))
+        db.execute("DELETE FROM evals WHERE run_key=?", (cut,))
+    runs = before.parent / "runs"
+    shutil.rmtree(runs / trained / "robust_critic")
+    (runs / cut / "result.json").unlink()
+    policy_bytes, metrics = (runs / trained / "policy.msgpack").read_bytes(), (runs / trained / "metrics.jsonl").read_text()
+
+    folder = tmp_path / "in_flight"
+    assert [label for label, _ in carry.pack(before, runs, folder)] == ["td3bc/hopper-medium/seed0"]
+    assert sorted(p.name for p in (folder / trained).iterdir()) == sorted(carry.KEPT)  # no checkpoint, no data
+    after.parent.mkdir()
+    source, copy = sqlite3.connect(before), sqlite3.connect(after)  # a consistent copy, as `publish` makes
+    source.backup(copy)
+    source.close(), copy.close()
+    assert carry.unpack(folder, after.parent / "runs") == [after.parent / "runs" / trained]
+    assert carry.unpack(folder, after.parent / "runs") == []  # a run directory already there is left alone
+    done = run_cli("sweep", str(spec), "--store", str(after), "--workers", "1", "--json", env=home_with("home2", 1.0))
+    assert done.returncode == 0 and json.loads(done.stdout)["done"] == 2, done.stderr
+
+    moved = after.parent / "runs" / trained
+    assert (moved / "policy.msgpack").read_bytes() == policy_bytes and (moved / "metrics.jsonl").read_text() == metrics
+    assert not (moved / "checkpoint.msgpack").exists()  # not trained again
+    with sqlite3.connect(after) as db:
+        second = {(label, a, e): (score, wall, p) for label, a, e, score, wall, p in db.execute(query)}
+        data = {key: json.loads(d)["sha256"] for key, d in db.execute("SELECT key, data FROM runs")}
+    ours = {c: v for c, v in second.items() if c[0].endswith("seed0")}
+    assert ours.keys() == {c for c in first if c[0].endswith("seed0")}
+    assert {v[2] for v in ours.values()} == {load_policy(moved).digest}
+    clean = ("td3bc/hopper-medium/seed0", "clean", 0.0)
+    assert ours[clean] == first[clean]  # kept as it was stored
+    assert all(ours[c][0] == first[c][0] for c in ours)  # the others made again, of the same policy
+    assert data[trained] == json.loads((moved / "run.json").read_text())["identity"]["dataset"]["sha256"]
+    assert data[cut] != data[trained]  # the run that was still training trained again, on this machine's data
+
+
 def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_for_bit(local_store, tmp_path):
     pytest.importorskip("ray")
     spec, local = local_store

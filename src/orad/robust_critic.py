@@ -9,7 +9,8 @@ averaged over twin critics i, with target networks (Polyak tau) and the inner ma
 policy did next) and the target is the twin minimum; the attack minimizes the first critic (as the critic
 attack does). `next_action="policy"` uses pi(s') instead, `critics=1` a single critic (orad <= 0.2 did both).
 Where the buffer has no next action (an episode cut by the time limit or by the end of the budget) pi(s') is
-used. Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit.
+used. Fitted critics are cached next to the policy, keyed by seed and settings, so evaluations do not refit;
+a fit in progress keeps its state and its examination there, so it resumes, also on another machine.
 
 The inner PGD starts at a uniform random point of B(a, eps_a), not at a: at a^ = a the gradient of
 (Q_R(s, a^) - Q_R(s, a))^2 is exactly 0, sign(0) = 0, and sign-PGD would never move (orad <= 0.2 did that, so
@@ -331,6 +332,38 @@ def partial_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> 
     return cache_file(run_dir, config, seed).with_suffix(".partial.msgpack")
 
 
+def examination_file(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> Path:
+    """The examination a fit in progress was made on (removed with the partial file once the cache is written).
+    Kept because a fit may resume on another machine, in a run directory carried there (benchmarks/paper_cpu.sh):
+    its CPU may step MuJoCo and the actor to other last bits, so examining the policy again could give another
+    buffer, on which the partial fit cannot go on."""
+    return cache_file(run_dir, config, seed).with_suffix(".examination.msgpack")
+
+
+def _examination(policy: Policy, run_dir: str | Path, config: RobustCriticConfig, seed: int, log) -> Examination:
+    """The saved examination of this policy if there is one, else a new one (saved before the fit starts)."""
+    path = examination_file(run_dir, config, seed)
+    if path.is_file():
+        per_seed = (len(policy.seeds), config.transitions)
+        obs, act = np.zeros((*per_seed, policy.env.obs_dim), np.float32), np.zeros((*per_seed, policy.env.act_dim),
+                                                                                 np.float32)
+        scalar = np.zeros(per_seed, np.float32)
+        template = dict(obs=obs, action=act, reward=scalar, next_obs=obs, done=scalar, next_action=act,
+                        has_next_action=scalar)  # also checks that the file's shapes fit this examination
+        try:
+            state, meta = checkpoint.load(path, template)
+            if meta.get("policy") != policy.digest:
+                raise ValueError("it is of another policy")
+            log(f"robust critic: the policy's examination is read from {path}")
+            return Examination(**state)
+        except (RunDirError, ValueError) as err:
+            log(f"warning: the saved examination {path} is not used ({err}); examining the policy again")
+    log(f"robust critic: examining the policy for {config.transitions} transitions per seed")
+    buffers = collect(policy, config, seed)
+    checkpoint.save(path, {f.name: np.asarray(getattr(buffers, f.name)) for f in fields(buffers)}, {"policy": policy.digest})
+    return buffers
+
+
 def _buffer_digest(buffers: Examination) -> str:
     """Which examination a partial fit was made on: a resumed fit must see the same buffer."""
     return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(buffers))).hexdigest()[:16]
@@ -352,13 +385,13 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
         try:
             params, info = checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
             partial.unlink(missing_ok=True)  # left when a fit was killed just after writing its cache
+            examination_file(run_dir, config, seed).unlink(missing_ok=True)
             return params, info
         except (RunDirError, ValueError) as err:  # a damaged cache: fitted again (deterministic), never used
             log(f"warning: {err}; fitting Q_R again")
-    log(f"robust critic: examining the policy for {config.transitions} transitions per seed, then "
-        f"{config.fit_steps} TD steps (cached in {path.parent})")
+    log(f"robust critic: fitting Q_R, {config.fit_steps} TD steps (cached in {path.parent})")
     path.parent.mkdir(parents=True, exist_ok=True)  # before the first chunk: `orad sweep --status` reads it
-    buffers = collect(policy, config, seed)
+    buffers = _examination(policy, run_dir, config, seed, log)
     digest = _buffer_digest(buffers)
     per_chunk = max(1, config.fit_steps // FIT_CHUNKS)
     resume = None
@@ -394,4 +427,5 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     kill_point("robust_critic.between_files")
     checkpoint.save(path, params, {"seed": seed})  # last: its presence means the cache is complete
     partial.unlink(missing_ok=True)
+    examination_file(run_dir, config, seed).unlink(missing_ok=True)
     return params, info

@@ -171,10 +171,15 @@ def _progress_bar(total: int, initial: int, enabled: bool):
 
 
 def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print,
-          tracking: TrackingConfig | None = None, config_format: str = "toml") -> TrainResult:
+          tracking: TrackingConfig | None = None, config_format: str = "toml",
+          finished_on_other_build: bool = False) -> TrainResult:
     """Train (or resume, or just report a finished run) into directory `out`. See the module docstring.
     `tracking` also sends the metrics to TensorBoard, W&B or CSV files (orad.tracking); the run's resolved
-    config is written as RUN/config.toml (or .yaml: `config_format`), what `orad train --config` reads."""
+    config is written as RUN/config.toml (or .yaml: `config_format`), what `orad train --config` reads.
+    `finished_on_other_build`: a finished run whose data was another build of the same named dataset (another
+    machine's: the builder's bytes depend on the CPU type) is reported as finished, not refused; its run.json
+    keeps the fingerprint of the data it trained on. A sweep sets it for run directories carried between
+    machines."""
     algo, algo_config = validate(config)
     if tracking is not None:
         tracking.validate()  # a missing package is an error now, not after the dataset is built
@@ -184,6 +189,10 @@ def train(config: TrainConfig, out: str | Path, progress: bool = True, log=print
     run = RunDir.at(out)
     defense_config = config.resolved_defense
     identity = _identity(config, algo_config, env_spec, dataset)
+    if finished_on_other_build and run.finished and _same_run_on_other_build(run, identity, config.dataset):
+        result = run.read_json(run.result_file)
+        log(f"{run.path}: already finished ({result['steps']} steps) on another build of {config.dataset}")
+        return _result_from_json(run, result, None)
     resuming = run.claim(identity, upgrade=_upgrade_identity)
     _write_config(run, config, algo_config, tracking, config_format)
     if run.finished:
@@ -444,6 +453,20 @@ def _identity(config: TrainConfig, algo_config, env_spec, dataset: Dataset) -> d
         "env": env_spec.name,
         "dataset": {"source": dataset.source, "transitions": dataset.size, "sha256": dataset_fingerprint(dataset)},
     }
+
+
+def _same_run_on_other_build(run: RunDir, identity: dict, dataset: str) -> bool:
+    """Whether `run` holds this run trained on another build of the named dataset `dataset` (identities equal
+    but for the data's fingerprint). A dataset given as a file is never another build: its bytes are the data."""
+    from orad.data import builder
+
+    if dataset not in builder.NAMES or not run.run_file.is_file():
+        return False
+    stored = _upgrade_identity(run.read_json(run.run_file).get("identity", {}))
+    stored_data = stored.get("dataset", {})
+    return (_without(stored, "dataset") == _without(identity, "dataset")
+            and _without(stored_data, "sha256") == _without(identity["dataset"], "sha256")
+            and stored_data.get("sha256") != identity["dataset"]["sha256"])
 
 
 def _defense_identity(defense: DefenseConfig) -> dict:

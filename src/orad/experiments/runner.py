@@ -108,7 +108,10 @@ def execute_job(job: TrainJob, spec: ExperimentSpec, store: Store, store_path: P
 
     out = runs_dir(store_path) / job.key
     settings = spec.evaluation
-    result = train(train_config(job, spec), out, progress=False, log=lambda _: None, tracking=tracking)
+    # A run directory carried from another machine (benchmarks/paper_cpu.sh) holds a finished training on that
+    # machine's build of the dataset: its evaluations go on with its policy, not refused for the data's bytes.
+    result = train(train_config(job, spec), out, progress=False, log=lambda _: None, tracking=tracking,
+                   finished_on_other_build=True)
     identity = RunDir.at(out).read_json(RunDir.at(out).run_file)["identity"] if tracking is not None else None
     policy = load_policy(out)
     # Scores stored by an earlier training of this run (another machine's, whose run directory is gone) are of
