@@ -340,6 +340,12 @@ def examination_file(run_dir: str | Path, config: RobustCriticConfig, seed: int)
     return cache_file(run_dir, config, seed).with_suffix(".examination.msgpack")
 
 
+def _remove_progress(run_dir: str | Path, config: RobustCriticConfig, seed: int) -> None:
+    """Remove what a fit keeps while it runs (its partial state and its examination): the cache is written."""
+    partial_file(run_dir, config, seed).unlink(missing_ok=True)
+    examination_file(run_dir, config, seed).unlink(missing_ok=True)
+
+
 def _examination(policy: Policy, run_dir: str | Path, config: RobustCriticConfig, seed: int, log) -> Examination:
     """The saved examination of this policy if there is one, else a new one (saved before the fit starts)."""
     path = examination_file(run_dir, config, seed)
@@ -348,19 +354,19 @@ def _examination(policy: Policy, run_dir: str | Path, config: RobustCriticConfig
         obs, act = np.zeros((*per_seed, policy.env.obs_dim), np.float32), np.zeros((*per_seed, policy.env.act_dim),
                                                                                  np.float32)
         scalar = np.zeros(per_seed, np.float32)
-        template = dict(obs=obs, action=act, reward=scalar, next_obs=obs, done=scalar, next_action=act,
-                        has_next_action=scalar)  # also checks that the file's shapes fit this examination
+        template = Examination(obs=obs, action=act, reward=scalar, next_obs=obs, done=scalar, next_action=act,
+                               has_next_action=scalar)  # also checks that the file's shapes fit this examination
         try:
-            state, meta = checkpoint.load(path, template)
+            buffers, meta = checkpoint.load(path, template)
             if meta.get("policy") != policy.digest:
                 raise ValueError("it is of another policy")
             log(f"robust critic: the policy's examination is read from {path}")
-            return Examination(**state)
+            return buffers
         except (RunDirError, ValueError) as err:
             log(f"warning: the saved examination {path} is not used ({err}); examining the policy again")
     log(f"robust critic: examining the policy for {config.transitions} transitions per seed")
     buffers = collect(policy, config, seed)
-    checkpoint.save(path, {f.name: np.asarray(getattr(buffers, f.name)) for f in fields(buffers)}, {"policy": policy.digest})
+    checkpoint.save(path, buffers, {"policy": policy.digest})
     return buffers
 
 
@@ -384,8 +390,7 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     if path.is_file() and path.with_suffix(".json").is_file():  # the parameters are written last
         try:
             params, info = checkpoint.load(path, template)[0], json.loads(path.with_suffix(".json").read_text())
-            partial.unlink(missing_ok=True)  # left when a fit was killed just after writing its cache
-            examination_file(run_dir, config, seed).unlink(missing_ok=True)
+            _remove_progress(run_dir, config, seed)  # left when a fit was killed just after writing its cache
             return params, info
         except (RunDirError, ValueError) as err:  # a damaged cache: fitted again (deterministic), never used
             log(f"warning: {err}; fitting Q_R again")
@@ -426,6 +431,5 @@ def robust_critic_params(policy: Policy, run_dir: str | Path, config: RobustCrit
     fileio.write_json(path.with_suffix(".json"), info)
     kill_point("robust_critic.between_files")
     checkpoint.save(path, params, {"seed": seed})  # last: its presence means the cache is complete
-    partial.unlink(missing_ok=True)
-    examination_file(run_dir, config, seed).unlink(missing_ok=True)
+    _remove_progress(run_dir, config, seed)
     return params, info
