@@ -180,6 +180,52 @@ def test_per_dataset_effects_are_the_iqm_difference_over_the_papers_attacks_with
             f"{w['value']:+.2f} [{w['low']:+.2f}, {w['high']:+.2f}] | higher |") in table
 
 
+def test_per_attack_effects_are_welchs_over_seeds_with_a_bonferroni_ci_and_set_against_the_papers_appendix(report):
+    from orad import paper
+
+    root, jobs, _ = report
+    summary = _summary(root)
+    defended = "TD3+BC + actor defense (actor)"
+    appendix = {(r.defense, r.datasets[0]): r for r in paper.appendix_rows()}
+    for dataset in DATASETS:
+        per_attack = summary["improvement"][defended]["per_dataset"][dataset]["per_attack"]
+        assert set(per_attack) == {"random@0.05", "critic@0.05"}
+        for name, c in per_attack.items():
+            attack = name.split("@")[0]
+            per_seed = {k: [_score(j, attack, 0.05) for j in sorted(jobs.values(), key=lambda j: j.seed)
+                            if j.dataset == dataset and j.algo == "td3bc" and j.defense == k and j.lam in (0.0, 1.0)]
+                        for k in ("actor", "none")}
+            welch = scipy_stats.ttest_ind(per_seed["actor"], per_seed["none"], equal_var=False)
+            assert c["difference"]["value"] == pytest.approx(np.mean(per_seed["actor"]) - np.mean(per_seed["none"]))
+            # two attacks in the store: each contrast at 1 - 0.05 / 2, scipy's interval at that level
+            assert c["level"] == pytest.approx(0.975)
+            assert [c["difference"]["low"], c["difference"]["high"]] == pytest.approx(list(welch.confidence_interval(0.95)))
+            assert [c["corrected"]["low"], c["corrected"]["high"]] == pytest.approx(list(welch.confidence_interval(0.975)))
+            assert c["corrected"]["low"] < c["difference"]["low"]
+            # seed 0 keeps 0.4 of the drop back, seeds 1 and 2 0.7 (random@0.05's drop is 5, critic@0.05's 15)
+            shown = "higher" if c["corrected"]["low"] > 0 else "no difference shown"
+            assert c["shown"] == shown
+            # the paper's side: its appendix rows of this dataset, and orad's effect minus the paper's
+            ours, theirs = appendix[("actor", dataset)], appendix[("none", dataset)]
+            p = c["paper"]
+            assert (p["x"], p["y"]) == (ours.values[attack], theirs.values[attack])
+            assert p["difference"]["value"] == pytest.approx(ours.values[attack] - theirs.values[attack])
+            assert p["difference"]["low"] < p["difference"]["value"] < p["difference"]["high"]
+            gap = p["gap"]
+            assert gap["value"] == pytest.approx(c["difference"]["value"] - p["difference"]["value"])
+            assert p["differs"] == ("differs" if gap["low"] > 0 or gap["high"] < 0 else "no difference shown")
+    # critic@0.05: the seeds gain 6, 10.5, 10.5 (mean 9.0): Welch's 95% CI
+    # (+1.07, +16.93) excludes 0, the corrected 97.5% one (-1.98, +19.98) does not, and the corrected one decides
+    c = summary["improvement"][defended]["per_dataset"]["walker2d-expert"]["per_attack"]["critic@0.05"]
+    assert c["difference"]["value"] == pytest.approx(9.0) and c["difference"]["low"] == pytest.approx(1.0654, abs=1e-3)
+    assert c["corrected"]["low"] == pytest.approx(-1.9828, abs=1e-3) and c["shown"] == "no difference shown"
+    table = (root / "paper" / "improvement.md").read_text()
+    assert "## Per dataset and attack" in table and "Bonferroni: 97.5% each" in table
+    assert (f"| {defended} | TD3+BC | walker2d-expert | critic@0.05 | {c['x']:.2f} / {c['y']:.2f} | "
+            f"{c['difference']['value']:+.2f} [{c['difference']['low']:+.2f}, {c['difference']['high']:+.2f}] | "
+            f"[{c['corrected']['low']:+.2f}, {c['corrected']['high']:+.2f}] | no difference shown | ") in table
+
+
 def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):
     root, _, _ = report
     cost = _summary(root)["training_cost"]

@@ -173,6 +173,18 @@ def test_welchs_difference_is_scipys_t_interval_and_covers_the_true_difference_9
         stats.welch_difference([5.0], [3.0, 4.0])
 
 
+def test_welchs_difference_at_a_corrected_level_is_scipys_interval_at_that_level_and_wider():
+    """Bonferroni's correction for 4 contrasts asks each for 1 - 0.05 / 4: scipy's interval at 98.75%."""
+    x, y = np.array([50.0, 53.0, 58.0]), np.array([40.0, 41.0, 45.0])
+    plain, corrected = stats.welch_difference(x, y), stats.welch_difference(x, y, level=0.9875)
+    welch = scipy_stats.ttest_ind(x, y, equal_var=False)
+    assert [corrected.low, corrected.high] == pytest.approx(list(welch.confidence_interval(0.9875)))
+    assert corrected.low < plain.low < plain.high < corrected.high and corrected.value == plain.value
+    for bad in (0.0, 1.0, 95):
+        with pytest.raises(ConfigError, match="between 0 and 1"):
+            stats.welch_difference(x, y, level=bad)
+
+
 def test_the_comparison_over_seeds_is_welchs_or_the_paired_t_test_on_one_dataset():
     x, y = np.array([50.0, 53.0, 58.0]), np.array([40.0, 41.0, 45.0, 47.0])
     unpaired = stats.compare_over_seeds([(x, y)], paired=False)

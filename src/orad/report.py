@@ -26,7 +26,9 @@ Written:
     robustness.png           IQM against eps per attack (eps 0 = clean), with CI bands
     profiles.png             performance profiles (fraction of runs above each score), clean and attacked
     improvement.md           probability that each defense beats its undefended algorithm, clean and attacked;
-                             per dataset, the IQM difference defended - undefended with its 95% CI
+                             per dataset, the IQM difference defended - undefended with its 95% CI; per dataset
+                             and attack, the effect over seeds (Bonferroni-corrected over the attacks) against
+                             the paper's appendix
     training_cost.md / .png  training wall-clock and updates/s per method (hours per 500k steps, the
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
@@ -221,8 +223,49 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
             if min(len(x), len(y)) >= MIN_RUNS:
                 seeds = stats.welch_difference(x.mean(axis=1), y.mean(axis=1))
                 entry[label] |= {"seeds_difference": seeds.as_dict(), "shown_over_seeds": _shown(seeds, len(x))}
+        if per_attack := _per_attack_effects(data, m, base, dataset, attacks):
+            entry["per_attack"] = per_attack
         effects[dataset] = entry
     return effects
+
+
+def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attacks: list[str]) -> dict:
+    """Per attack on one dataset, the defense's effect over seeds: mean(defended) - mean(undefended) with Welch's
+    95% CI and with the CI corrected for the k = len(attacks) contrasts a reading of this dataset looks at
+    (Bonferroni: each at 1 - 0.05 / k), the sign shown only by the corrected one. Where the paper's appendix has
+    both rows (TD3+BC at its eps), its difference too, with Welch's 95% CI from the rows' means and stds of its 5
+    seeds, and orad's effect minus the paper's with the corrected CI (the two sides independent): 'differs' only
+    where that excludes 0."""
+    from orad.report_paper import _paper_parts
+
+    level = 1 - 0.05 / len(attacks)
+    meta = data.methods[m]
+    rows = {r.defense: r for r in paper.appendix_rows() if r.datasets[0] == dataset}
+    paper_rows = (rows.get(meta["defense"]), rows.get("none")) if meta["algo"] == "td3bc" else (None, None)
+    out = {}
+    for name in attacks:
+        x, y = pooled_matrix(data.cells[m], [name], [dataset]), pooled_matrix(data.cells[base], [name], [dataset])
+        if x is None or y is None or min(len(x), len(y)) < MIN_RUNS:
+            continue
+        x, y = x[:, 0], y[:, 0]
+        corrected = stats.welch_difference(x, y, level)
+        entry = {"x": float(x.mean()), "y": float(y.mean()), "difference": stats.welch_difference(x, y).as_dict(),
+                 "corrected": corrected.as_dict(), "level": level, "shown": _shown(corrected, len(x))}
+        attack, eps = next((a, e) for n, a, e in data.evaluations if n == name)
+        if all(paper_rows) and attack in paper.PAPER_ATTACKS and abs(eps - paper.PAPER_EPS) < 1e-12:
+            defended, undefended = paper_rows
+            theirs = defended.values[attack] - undefended.values[attack]
+            their_parts = _paper_parts([defended.std[attack]]) + _paper_parts([undefended.std[attack]])
+            low, high, _ = stats.satterthwaite_interval(theirs, their_parts)
+            ours = [(float(np.var(v, ddof=1)) / len(v), len(v) - 1) for v in (x, y)]
+            gap = entry["difference"]["value"] - theirs
+            gap_low, gap_high, _ = stats.satterthwaite_interval(gap, ours + their_parts, level)
+            entry["paper"] = {"x": defended.values[attack], "y": undefended.values[attack],
+                              "difference": {"value": theirs, "low": low, "high": high},
+                              "gap": {"value": gap, "low": gap_low, "high": gap_high},
+                              "differs": "differs" if gap_low > 0 or gap_high < 0 else "no difference shown"}
+        out[name] = entry
+    return out
 
 
 def _shown(difference: stats.Estimate, runs: int) -> str:
@@ -326,7 +369,41 @@ def _improvement_table(summary: dict) -> str:
                           c["shown"], f"{w['value']:+.2f} [{w['low']:+.2f}, {w['high']:+.2f}]" if w else "-",
                           c.get("shown_over_seeds", "-")]
             lines.append(f"| {m} | {summary['improvement'][m]['against']} | {dataset} | " + " | ".join(cells) + " |")
+        lines += _per_attack_table(summary, per_dataset)
     return "\n".join(lines) + "\n"
+
+
+def _per_attack_table(summary: dict, per_dataset: list) -> list[str]:
+    attacks = summary["improvement_attacks"]  # in the paper's order (summary.json sorts its keys)
+    found = [(m, d, name, e["per_attack"][name]) for m, d, e in per_dataset for name in attacks
+             if name in e.get("per_attack", {})]
+    if not found:
+        return []
+    k = len(attacks)
+    level = found[0][3]["level"]
+
+    def interval(e: dict) -> str:
+        return f"{e['value']:+.2f} [{e['low']:+.2f}, {e['high']:+.2f}]"
+
+    lines = ["", "## Per dataset and attack: the defense's effect over seeds, against the paper's", "",
+             f"Each of the {k} attacks above on its own: the defended seeds' mean minus the undefended seeds' with "
+             f"Welch's 95% CI, and with the CI corrected for the {k} contrasts a reading of one dataset looks at "
+             f"(Bonferroni: {100 * level:.4g}% each); 'higher' / 'lower' only where the corrected CI excludes 0. "
+             "The paper's: its appendix means of the two rows (5 seeds each) and their difference with Welch's 95% "
+             "CI from the rows' stds; 'orad - paper' is orad's effect minus the paper's with the corrected CI, "
+             "'differs' only where that excludes 0 (the paper trained 500k steps and searched lambda per dataset).",
+             "", "| method | against | dataset | attack | orad: defended / undefended | difference [Welch 95% CI] | "
+             f"[corrected {100 * level:.4g}% CI] | shown (corrected) | paper: defended / undefended | "
+             "paper's difference [Welch 95% CI] | orad - paper [corrected CI] | effect against the paper's |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m, dataset, name, c in found:
+        p = c.get("paper")
+        theirs = ([f"{p['x']:.2f} / {p['y']:.2f}", interval(p["difference"]), interval(p["gap"]), p["differs"]]
+                  if p else ["-"] * 4)
+        lines.append(" | ".join([f"| {m}", summary["improvement"][m]["against"], dataset, name,
+                                 f"{c['x']:.2f} / {c['y']:.2f}", interval(c["difference"]),
+                                 interval(c["corrected"]).split(" ", 1)[1], c["shown"], *theirs]) + " |")
+    return lines
 
 
 def _cost_table(summary: dict) -> str:

@@ -30,7 +30,7 @@ METRICS = ("iqm", "mean", "median")
 
 @dataclass(frozen=True)
 class Estimate:
-    """A point estimate with its 95% bootstrap confidence interval."""
+    """A point estimate with its confidence interval (95%, bootstrap or t, unless said otherwise)."""
 
     value: float
     low: float
@@ -188,25 +188,28 @@ class Comparison:
     relative: Estimate | None
 
 
-def satterthwaite_interval(centre: float, parts: list[tuple[float, int]]) -> tuple[float, float, float | None]:
-    """The 95% t interval around `centre` of a sum of independent estimates, each given as (its variance, its
-    degrees of freedom): variances summed, Welch-Satterthwaite's degrees of freedom; (low, high, freedom).
-    For estimates known only by their mean and std (a paper's), where `welch_difference` needs the runs."""
+def satterthwaite_interval(centre: float, parts: list[tuple[float, int]],
+                           level: float = 0.95) -> tuple[float, float, float | None]:
+    """The t interval (95% unless `level` says otherwise) around `centre` of a sum of independent estimates, each
+    given as (its variance, its degrees of freedom): variances summed, Welch-Satterthwaite's degrees of freedom;
+    (low, high, freedom). For estimates known only by their mean and std (a paper's), where `welch_difference`
+    needs the runs."""
     from scipy.stats import t
 
     total = sum(v for v, _ in parts)
     if total == 0:  # no spread on either side: a point, and no degrees of freedom to speak of
         return centre, centre, None
     freedom = total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0)
-    half = float(t.ppf(0.975, freedom)) * math.sqrt(total)
+    half = float(t.ppf(0.5 + level / 2, freedom)) * math.sqrt(total)
     return centre - half, centre + half, freedom
 
 
-def welch_difference(x: np.ndarray, y: np.ndarray) -> Estimate:
-    """mean(x) - mean(y) with Welch's 95% t CI, x and y one score per run (e.g. a seed's mean over tasks): the
+def welch_difference(x: np.ndarray, y: np.ndarray, level: float = 0.95) -> Estimate:
+    """mean(x) - mean(y) with Welch's t CI (95% unless `level` says otherwise, e.g. 1 - 0.05 / k for one of k
+    contrasts, Bonferroni's correction), x and y one score per run (e.g. a seed's mean over tasks): the
     small-sample test with the runs as the independent units, where a bootstrap over 3 runs only spans their
     range. No spread on either side: a point. The one-dataset case of `compare_over_seeds`."""
-    return compare_over_seeds([(x, y)], paired=False).difference
+    return compare_over_seeds([(x, y)], paired=False, level=level).difference
 
 
 @dataclass(frozen=True)
@@ -233,7 +236,8 @@ def _contrast_parts(groups, paired: bool, weight: float) -> list[tuple[float, in
                                                  (weight ** 2 * np.var(y, ddof=1) / len(y) / k ** 2, len(y) - 1))]
 
 
-def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: bool) -> SeedComparison:
+def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: bool,
+                       level: float = 0.95) -> SeedComparison:
     """The seed-level test of a pooled comparison. `groups`: one (x, y) per stratum, each one score per run
     (`paired`: the same runs scored two ways, x[i] and y[i] the same run). The difference of the levels is a sum
     of independent per-stratum estimates, each with its runs' variance (Welch's two-sample one, or the paired
@@ -242,9 +246,11 @@ def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: 
     change's interval is Fieller's for the ratio of the levels (the set of ratios r for which
     mean(x) - r * mean(y) = 0 is not rejected), with the degrees of freedom of that contrast at the estimate.
     Where the bootstrap over 3 seeds spans only their range (~75% coverage), this covers ~95%
-    (tests/test_stats.py)."""
+    (tests/test_stats.py). `level`: the intervals' confidence, 95% unless given."""
     from scipy.stats import t
 
+    if not 0 < level < 1:
+        raise ConfigError(f"a confidence level is between 0 and 1 (got {level})")
     groups = [(np.asarray(x, float), np.asarray(y, float)) for x, y in groups]
     if not groups:
         raise ConfigError("a comparison over seeds needs at least one dataset")
@@ -255,7 +261,7 @@ def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: 
             raise ConfigError(f"a paired comparison needs the same runs for both (got {len(x)} and {len(y)})")
     a = float(np.mean([x.mean() for x, _ in groups]))
     b = float(np.mean([y.mean() for _, y in groups]))
-    low, high, freedom = satterthwaite_interval(a - b, _contrast_parts(groups, paired, 1.0))
+    low, high, freedom = satterthwaite_interval(a - b, _contrast_parts(groups, paired, 1.0), level)
     difference = Estimate(a - b, float(low), float(high))
     freedom = None if freedom is None else float(freedom)
     if b <= 0:
@@ -265,7 +271,7 @@ def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: 
     total = sum(v for v, _ in parts)
     if total == 0:
         return SeedComparison(a, b, difference, Estimate(q - 1, q - 1, q - 1), freedom)
-    crit = float(t.ppf(0.975, total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0))) ** 2
+    crit = float(t.ppf(0.5 + level / 2, total ** 2 / sum(v ** 2 / f for v, f in parts if v > 0))) ** 2
     # Fieller: (a - r b)^2 <= crit * (var_a - 2 r cov + r^2 var_b), a quadratic in r, with each variance and the
     # covariance (paired runs only) of the levels read off their runs.
     k = len(groups)
