@@ -236,7 +236,7 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
     both rows (TD3+BC at its eps), its difference too, with Welch's 95% CI from the rows' means and stds of its 5
     seeds, and orad's effect minus the paper's with the corrected CI (the two sides independent): 'differs' only
     where that excludes 0."""
-    from orad.report_paper import _paper_parts
+    from orad.report_paper import paper_parts  # the paper's side of every Welch interval against it
 
     level = 1 - 0.05 / len(attacks)
     meta = data.methods[m]
@@ -255,7 +255,7 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
         if all(paper_rows) and attack in paper.PAPER_ATTACKS and abs(eps - paper.PAPER_EPS) < 1e-12:
             defended, undefended = paper_rows
             theirs = defended.values[attack] - undefended.values[attack]
-            their_parts = _paper_parts([defended.std[attack]]) + _paper_parts([undefended.std[attack]])
+            their_parts = paper_parts([defended.std[attack]]) + paper_parts([undefended.std[attack]])
             low, high, _ = stats.satterthwaite_interval(theirs, their_parts)
             ours = [(float(np.var(v, ddof=1)) / len(v), len(v) - 1) for v in (x, y)]
             gap = entry["difference"]["value"] - theirs

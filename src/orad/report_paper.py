@@ -52,7 +52,7 @@ def _inside(value: float, estimate: dict) -> str:
     return "paper inside orad's CI"
 
 
-def _paper_parts(stds: list[float], seeds: int = paper.PAPER_SEEDS) -> list[tuple[float, int]]:
+def paper_parts(stds: list[float], seeds: int = paper.PAPER_SEEDS) -> list[tuple[float, int]]:
     """The variance of each dataset's share of the paper's mean of `len(stds)` per-dataset means."""
     k = len(stds)
     return [(std ** 2 / seeds / k ** 2, seeds - 1) for std in stds]
@@ -62,7 +62,7 @@ def paper_interval(means: list[float], stds: list[float], seeds: int = paper.PAP
     """The 95% Student-t CI of the paper's mean of per-dataset means, each from `seeds` runs with its std (one
     dataset: the plain t interval; several: their variances of the mean summed, Welch-Satterthwaite's degrees of
     freedom)."""
-    low, high, _ = stats.satterthwaite_interval(sum(means) / len(means), _paper_parts(stds, seeds))
+    low, high, _ = stats.satterthwaite_interval(sum(means) / len(means), paper_parts(stds, seeds))
     return low, high
 
 
@@ -77,7 +77,7 @@ def difference_interval(matrix, means: list[float], stds: list[float],
     runs, k = matrix.shape
     ours = [(float(np.var(matrix[:, d], ddof=1)) / runs / k ** 2, runs - 1) for d in range(k)]
     difference = float(matrix.mean()) - sum(means) / k
-    low, high, freedom = stats.satterthwaite_interval(difference, ours + _paper_parts(stds, seeds))
+    low, high, freedom = stats.satterthwaite_interval(difference, ours + paper_parts(stds, seeds))
     return difference, low, high, freedom
 
 
