@@ -172,6 +172,7 @@ def _improvements(data: Collected, methods: list[str], attacks: list[str], reps:
     (every attack at the table eps as a task of its own)."""
     results = {}
     attacked = data.attacked_evaluations
+    appendix = {(r.defense, r.datasets[0]): r for r in paper.appendix_rows()}
     for m in methods:
         base = m.split(" + ")[0]
         if m == base or base not in data.cells:
@@ -188,7 +189,7 @@ def _improvements(data: Collected, methods: list[str], attacks: list[str], reps:
             x = np.concatenate([p[0][:runs] for p in pairs], axis=1)
             y = np.concatenate([p[1][:runs] for p in pairs], axis=1)
             entry[label] = stats.probability_of_improvement(x, y, reps=reps).as_dict()
-        entry["per_dataset"] = _per_dataset_effects(data, m, base, datasets, attacks, reps)
+        entry["per_dataset"] = _per_dataset_effects(data, m, base, datasets, attacks, reps, appendix)
         results[m] = entry
     return results
 
@@ -203,7 +204,7 @@ def per_dataset_attacks(data: Collected) -> list[str]:
 
 
 def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str], attacks: list[str],
-                         reps: int) -> dict:
+                         reps: int, appendix: dict) -> dict:
     """Per dataset, IQM(defended) - IQM(undefended), clean and under `attacks` (each a task), with the
     95% bootstrap CI of the difference (each method's runs resampled on their own, as claims.md does): the
     numbers a per-dataset reading needs, where claims.md pools the datasets of a type. Beside it, the difference
@@ -223,25 +224,27 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
             if min(len(x), len(y)) >= MIN_RUNS:
                 seeds = stats.welch_difference(x.mean(axis=1), y.mean(axis=1))
                 entry[label] |= {"seeds_difference": seeds.as_dict(), "shown_over_seeds": _shown(seeds, len(x))}
-        if per_attack := _per_attack_effects(data, m, base, dataset, attacks):
+        if per_attack := _per_attack_effects(data, m, base, dataset, attacks, appendix):
             entry["per_attack"] = per_attack
         effects[dataset] = entry
     return effects
 
 
-def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attacks: list[str]) -> dict:
+def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attacks: list[str],
+                        appendix: dict) -> dict:
     """Per attack on one dataset, the defense's effect over seeds: mean(defended) - mean(undefended) with Welch's
     95% CI and with the CI corrected for the k = len(attacks) contrasts a reading of this dataset looks at
     (Bonferroni: each at 1 - 0.05 / k), the sign shown only by the corrected one. Where the paper's appendix has
     both rows (TD3+BC at its eps), its difference too, with Welch's 95% CI from the rows' means and stds of its 5
     seeds, and orad's effect minus the paper's with the corrected CI (the two sides independent): 'differs' only
-    where that excludes 0."""
+    where that excludes 0. `appendix`: the paper's appendix rows by (defense, dataset)."""
     from orad.report_paper import paper_parts  # the paper's side of every Welch interval against it
 
     level = 1 - 0.05 / len(attacks)
     meta = data.methods[m]
-    rows = {r.defense: r for r in paper.appendix_rows() if r.datasets[0] == dataset}
-    paper_rows = (rows.get(meta["defense"]), rows.get("none")) if meta["algo"] == "td3bc" else (None, None)
+    paper_rows = (None, None)
+    if meta["algo"] == "td3bc":
+        paper_rows = (appendix.get((meta["defense"], dataset)), appendix.get(("none", dataset)))
     out = {}
     for name in attacks:
         x, y = pooled_matrix(data.cells[m], [name], [dataset]), pooled_matrix(data.cells[base], [name], [dataset])
@@ -257,7 +260,7 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
             theirs = defended.values[attack] - undefended.values[attack]
             their_parts = paper_parts([defended.std[attack]]) + paper_parts([undefended.std[attack]])
             low, high, _ = stats.satterthwaite_interval(theirs, their_parts)
-            ours = [(float(np.var(v, ddof=1)) / len(v), len(v) - 1) for v in (x, y)]
+            ours = stats.contrast_parts([(x, y)], paired=False)
             gap = entry["difference"]["value"] - theirs
             gap_low, gap_high, _ = stats.satterthwaite_interval(gap, ours + their_parts, level)
             entry["paper"] = {"x": defended.values[attack], "y": undefended.values[attack],

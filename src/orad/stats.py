@@ -227,7 +227,7 @@ class SeedComparison:
     freedom: float | None  # Welch-Satterthwaite degrees of freedom of the difference
 
 
-def _contrast_parts(groups, paired: bool, weight: float) -> list[tuple[float, int]]:
+def contrast_parts(groups, paired: bool, weight: float = 1.0) -> list[tuple[float, int]]:
     """(variance, degrees of freedom) of each independent piece of mean(x) - weight * mean(y) over strata."""
     k = len(groups)
     if paired:
@@ -261,13 +261,13 @@ def compare_over_seeds(groups: Sequence[tuple[np.ndarray, np.ndarray]], paired: 
             raise ConfigError(f"a paired comparison needs the same runs for both (got {len(x)} and {len(y)})")
     a = float(np.mean([x.mean() for x, _ in groups]))
     b = float(np.mean([y.mean() for _, y in groups]))
-    low, high, freedom = satterthwaite_interval(a - b, _contrast_parts(groups, paired, 1.0), level)
+    low, high, freedom = satterthwaite_interval(a - b, contrast_parts(groups, paired), level)
     difference = Estimate(a - b, float(low), float(high))
     freedom = None if freedom is None else float(freedom)
     if b <= 0:
         return SeedComparison(a, b, difference, None, freedom)
     q = a / b
-    parts = _contrast_parts(groups, paired, q)
+    parts = contrast_parts(groups, paired, q)
     total = sum(v for v, _ in parts)
     if total == 0:
         return SeedComparison(a, b, difference, Estimate(q - 1, q - 1, q - 1), freedom)
