@@ -24,8 +24,10 @@ def configure() -> None:
 
     from orad.data.registry import orad_home
 
-    if os.environ.get("ORAD_JAX_CACHE", "1") != "0" and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", str(orad_home() / "jax-cache"))
+    if os.environ.get("ORAD_JAX_CACHE", "1") != "0":
+        # JAX_COMPILATION_CACHE_DIR picks the folder only: the threshold below applies there too
+        folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(orad_home() / "jax-cache")
+        jax.config.update("jax_compilation_cache_dir", folder)
         threshold = os.environ.get("ORAD_JAX_CACHE_MIN_COMPILE_S", "0")
         try:
             seconds = float(threshold)
