@@ -14,9 +14,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="session", autouse=True)
 def orad_home(tmp_path_factory) -> Path:
-    """Every test session gets its own cache, so tests never read a user's datasets."""
+    """Every test session gets its own cache, so tests never read a user's datasets. Its compiled programs are
+    kept there for every process the session starts, including those a test gives another ORAD_HOME (a second
+    "machine"), which would otherwise compile everything again."""
     home = tmp_path_factory.mktemp("orad_home")
     os.environ["ORAD_HOME"] = str(home)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(home / "jax-cache")
     return home
 
 

@@ -289,9 +289,7 @@ def test_a_run_carried_to_another_machine_after_its_training_goes_on_with_its_po
         shutil.copy(small_dataset_path, datasets / "hopper-medium.hdf5")
         with h5py.File(datasets / "hopper-medium.hdf5", "r+") as f:
             f["rewards"][0] += reward_shift
-        # its own datasets, but the test session's compiled programs (no cold compile on either "machine")
-        return {"ORAD_HOME": str(tmp_path / name),
-                "JAX_COMPILATION_CACHE_DIR": str(Path(os.environ["ORAD_HOME"]) / "jax-cache")}
+        return {"ORAD_HOME": str(tmp_path / name)}
 
     spec = tmp_path / "named.toml"
     spec.write_text(SPEC.format(dataset="hopper-medium").replace('["none", "actor"]', '["none"]').replace(
