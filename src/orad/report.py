@@ -172,7 +172,7 @@ def _improvements(data: Collected, methods: list[str], attacks: list[str], reps:
     (every attack at the table eps as a task of its own)."""
     results = {}
     attacked = data.attacked_evaluations
-    appendix = {(r.defense, r.datasets[0]): r for r in paper.appendix_rows()}
+    appendix = paper.appendix_by_dataset()
     for m in methods:
         base = m.split(" + ")[0]
         if m == base or base not in data.cells:

@@ -123,7 +123,7 @@ def compare(data: Collected, reps: int) -> dict:
     names = {"clean": "clean", **{a: evaluation_name(a, eps) for a in paper.PAPER_ATTACKS}}
     if not any(n == names["critic"] or n == names["random"] for n, _, _ in data.evaluations):
         out["not_compared"].append(f"the store has no evaluation at the paper's eps {eps}: no attacked cell compared")
-    appendix = {(r.defense, r.datasets[0]): r for r in paper.appendix_rows()}
+    appendix = paper.appendix_by_dataset()
     for method, meta in data.methods.items():
         cells = data.cells[method]
         if meta["algo"] == "td3bc":

@@ -52,6 +52,11 @@ def appendix_rows() -> list[PaperRow]:
                      dict(zip(names, row["mean"])), dict(zip(names, row["std"]))) for row in _data()["appendix"]]
 
 
+def appendix_by_dataset() -> dict[tuple[str, str], PaperRow]:
+    """The appendix rows by (defense, dataset): each row is of one dataset."""
+    return {(r.defense, r.datasets[0]): r for r in appendix_rows()}
+
+
 def appendix_mean(defense: str, datasets: list[str]) -> dict | None:
     """The paper's mean over `datasets` of its per-dataset TD3+BC means (equal seeds per dataset, so this is
     the mean over all those runs), per evaluation; None if the appendix lacks one of the datasets."""
