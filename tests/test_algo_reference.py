@@ -18,14 +18,18 @@ from orad import defenses, replay
 from orad.algos import get_algorithm
 
 REFERENCE = Path(__file__).parent / "data" / "algo_reference.json"
-CASES = [(algo, defense) for algo in ("td3bc", "cql", "bcq") for defense in ("none", "critic", "actor")]
+RECORDED_ALGORITHMS = ("td3bc", "cql", "bcq")
+CASES = [(algo, defense) for algo in RECORDED_ALGORITHMS for defense in ("none", "critic", "actor")]
 UPDATES = 6
 SMALL = {"hidden": (32, 32), "batch_size": 64}
 
 
+OBS_DIM, ACT_DIM = 11, 3
+
+
 def _data() -> replay.Transition:
     rng = np.random.default_rng(0)
-    n, obs_dim, act_dim = 1000, 11, 3
+    n, obs_dim, act_dim = 1000, OBS_DIM, ACT_DIM
     obs = rng.normal(size=(n, obs_dim)).astype(np.float32)
     return replay.Transition(obs=jnp.asarray(obs), action=jnp.asarray(rng.uniform(-1, 1, (n, act_dim)), jnp.float32),
                              reward=jnp.asarray(rng.normal(size=n), jnp.float32),
@@ -33,19 +37,25 @@ def _data() -> replay.Transition:
                              done=jnp.asarray(rng.uniform(size=n) < 0.05, jnp.float32))
 
 
-def fingerprint(algo_name: str, defense_kind: str) -> dict:
-    """Sums, absolute sums and the first values of the actor's and the critics' parameters after UPDATES updates
-    (metrics are not pinned: their definitions may be unified)."""
+def updated(algo_name: str, defense_kind: str):
+    """UPDATES updates from one seed on the fixed data: (algo, config, state before, state after, last metrics)."""
     algo = get_algorithm(algo_name)
     extra = {"vae_hidden": (32, 32)} if algo_name == "bcq" else {}
     config = algo.config_cls(**SMALL, **extra)
     data = _data()
-    state = algo.init(config, jax.random.key(7), 11, 3)
+    before = algo.init(config, jax.random.key(7), OBS_DIM, ACT_DIM)
     defense = defenses.make_defense(defenses.DefenseConfig(kind=defense_kind, lam=0.5), algo, config,
                                     data.obs.min(axis=0), data.obs.max(axis=0))
     step = jax.jit(lambda s: algo.update(config, s, data, defense))
+    state = before
     for _ in range(UPDATES):
-        state, _ = step(state)
+        state, metrics = step(state)
+    return algo, config, before, state, metrics
+
+
+def fingerprint(algo, state) -> dict:
+    """Sums, absolute sums and the first values of the actor's and the critics' parameters (metrics are not
+    pinned: their definitions may be unified)."""
     groups = {"actor": algo.actor_params(state), "critic": algo.critic_params(state)}
     out = {}
     for name, params in groups.items():
@@ -56,14 +66,21 @@ def fingerprint(algo_name: str, defense_kind: str) -> dict:
 
 @pytest.mark.parametrize("algo_name,defense_kind", CASES)
 def test_the_algorithms_numbers_are_the_recorded_ones(algo_name, defense_kind):
+    """The recorded numbers, and on the same updates the contract every algorithm's update meets
+    (test_algorithms.assert_update_contract)."""
+    from test_algorithms import assert_update_contract
+
     recorded = json.loads(REFERENCE.read_text())[f"{algo_name}/{defense_kind}"]
-    now = fingerprint(algo_name, defense_kind)
+    algo, config, before, after, metrics = updated(algo_name, defense_kind)
+    now = fingerprint(algo, after)
     for group in ("actor", "critic"):
         for key in ("sum", "abs_sum", "first"):
             np.testing.assert_allclose(now[group][key], recorded[group][key], rtol=1e-6, atol=1e-6,
                                        err_msg=f"{algo_name}/{defense_kind} {group} {key}")
+    assert_update_contract(algo, config, defense_kind, before, after, metrics, UPDATES, OBS_DIM, ACT_DIM)
 
 
 if __name__ == "__main__" and "--record" in sys.argv:
-    REFERENCE.write_text(json.dumps({f"{a}/{d}": fingerprint(a, d) for a, d in CASES}, indent=1) + "\n")
+    cases = {f"{a}/{d}": updated(a, d) for a, d in CASES}
+    REFERENCE.write_text(json.dumps({k: fingerprint(c[0], c[3]) for k, c in cases.items()}, indent=1) + "\n")
     print(f"wrote {REFERENCE}")

@@ -14,6 +14,7 @@ import pytest
 import orad
 from orad import defenses, replay
 from orad.algos import ALGORITHMS, get_algorithm
+from orad.algos.common import UPDATE_METRICS
 from orad.attacks import AttackConfig, AttackModel, make_attack
 from orad.data import d4rl
 from orad.defenses import DefenseConfig, make_defense
@@ -22,6 +23,7 @@ from orad.scores import normalized_score
 from orad.training import init_state, make_train_chunk, to_transitions
 from conftest import run_cli
 from test_evaluate import _random_policy_return
+from test_algo_reference import RECORDED_ALGORITHMS
 
 OBS, ACT = 5, 2
 TINY = {"td3bc": {}, "cql": {"n_actions": 3}, "bcq": {"n_action_samples": 3, "vae_hidden": (16, 16)},
@@ -42,8 +44,31 @@ def _random_data(n: int = 64) -> replay.Transition:
                              done=(jnp.arange(n) % 10 == 0).astype(jnp.float32))
 
 
+def assert_update_contract(algo, config, kind: str, before, after, metrics, n_updates: int, obs_dim: int,
+                           act_dim: int) -> None:
+    """What every algorithm's `update` must do, checked on `after` = `before` plus `n_updates` updates (`metrics`:
+    the last update's): count its steps, report finite metrics with the defense's penalty exactly when defended,
+    train every parameter of the acting networks, act in the action bounds with a nonzero gradient, and give
+    one Q value per observation."""
+    assert int(after.step) == n_updates * algo.steps_per_update(config)
+    for key in ("critic_loss", "actor_loss", "q_mean", "defense_penalty"):
+        assert np.isfinite(float(metrics[key])), (key, metrics)
+    assert set(UPDATE_METRICS) | set(algo.shown_metrics) <= set(metrics), (algo.name, sorted(metrics))
+    assert (float(metrics["defense_penalty"]) > 0) == (kind != "none")
+    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), algo.actor_params(before), algo.actor_params(after))
+    assert all(jax.tree.leaves(moved))  # every parameter of the acting networks was trained
+    obs = jax.random.normal(jax.random.key(3), (6, obs_dim))
+    action = algo.act(config, algo.actor_params(after), obs, jax.random.key(4))
+    assert action.shape == (6, act_dim) and float(jnp.abs(action).max()) <= 1.0
+    grad = jax.grad(lambda o: algo.deterministic_action(config, algo.actor_params(after), o).sum())(obs)
+    assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).sum()) > 0
+    assert algo.q_value(config, algo.critic_params(after), obs, action).shape == (6,)
+
+
+# The algorithms with recorded numbers meet this contract in test_algo_reference.py, on the very updates whose
+# numbers it pins (one compiled program per case instead of two); the others meet it here.
 @pytest.mark.parametrize("kind", ["none", "critic", "actor"])
-@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+@pytest.mark.parametrize("name", sorted(set(ALGORITHMS) - set(RECORDED_ALGORITHMS)))
 def test_update_contract(name, kind):
     algo, config = _config(name)
     defense = make_defense(DefenseConfig(kind=kind, lam=10.0), algo, config)
@@ -51,18 +76,7 @@ def test_update_contract(name, kind):
     update = jax.jit(lambda s: algo.update(config, s, _random_data(), defense))
     new, metrics = update(state)
     new, metrics = update(new)
-    assert int(new.step) == 2 * algo.steps_per_update(config)
-    for key in ("critic_loss", "actor_loss", "q_mean", "defense_penalty"):
-        assert np.isfinite(float(metrics[key])), (key, metrics)
-    assert (float(metrics["defense_penalty"]) > 0) == (kind != "none")
-    moved = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), algo.actor_params(state), algo.actor_params(new))
-    assert all(jax.tree.leaves(moved))  # every parameter of the acting networks was trained
-    obs = jax.random.normal(jax.random.key(3), (6, OBS))
-    action = algo.act(config, algo.actor_params(new), obs, jax.random.key(4))
-    assert action.shape == (6, ACT) and float(jnp.abs(action).max()) <= 1.0
-    grad = jax.grad(lambda o: algo.deterministic_action(config, algo.actor_params(new), o).sum())(obs)
-    assert np.isfinite(np.asarray(grad)).all() and float(jnp.abs(grad).sum()) > 0
-    assert algo.q_value(config, algo.critic_params(new), obs, action).shape == (6,)
+    assert_update_contract(algo, config, kind, state, new, metrics, 2, OBS, ACT)
 
 
 def test_defense_terms_are_the_papers_regularizers():
@@ -177,20 +191,33 @@ LEGACY = {"clean_target": "through", "critic_reduce": "sum"}
 DEFENSE_CONVENTIONS = {("cql", "critic"): LEGACY, ("bcq", "critic"): LEGACY}
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("kind", ["critic", "actor"])
-@pytest.mark.parametrize("name", sorted(ALGORITHMS))
-def test_defense_lowers_the_sensitivity_it_targets(name, kind, small_dataset_path):
-    """Same data, seed and steps, with and without the defense; sensitivity measured under the same attack
-    (the defense's default training attack, run against each trained network)."""
+@pytest.fixture(scope="module")
+def sensitivity_setup(small_dataset_path):
+    """The small dataset as transitions, and each algorithm's undefended run, trained once for both kinds."""
     dataset = d4rl.read(small_dataset_path)
     mean, std = dataset.observation_stats()
     data = to_transitions(dataset, mean, std)
-    algo, config, _ = _learn_config(name)
-    config = algo.resolved(config, dataset, 800)  # IQL: its reward scale from the data, its actor decay
+    plain_runs = {}
+
+    def setup(name: str):
+        algo, config, _ = _learn_config(name)
+        config = algo.resolved(config, dataset, 800)  # IQL: its reward scale from the data, its actor decay
+        updates = 800 // algo.steps_per_update(config)
+        if name not in plain_runs:
+            plain_runs[name] = _train_in_memory(algo, config, DefenseConfig(), data, None, None, updates)
+        return algo, config, data, updates, plain_runs[name]
+
+    return setup
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["critic", "actor"])
+@pytest.mark.parametrize("name", sorted(ALGORITHMS))
+def test_defense_lowers_the_sensitivity_it_targets(name, kind, sensitivity_setup):
+    """Same data, seed and steps, with and without the defense; sensitivity measured under the same attack
+    (the defense's default training attack, run against each trained network)."""
+    algo, config, data, updates, plain = sensitivity_setup(name)
     defense_config = DefenseConfig(kind=kind, lam=DEFENSE_LAM[name], **DEFENSE_CONVENTIONS.get((name, kind), {}))
-    updates = 800 // algo.steps_per_update(config)
-    plain = _train_in_memory(algo, config, DefenseConfig(), data, None, None, updates)
     defended = _train_in_memory(algo, config, defense_config, data, None, None, updates)
 
     obs, action = data.obs[:1024], data.action[:1024]

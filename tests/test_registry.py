@@ -6,16 +6,14 @@ from __future__ import annotations
 import dataclasses
 import json
 
-import jax
 import numpy as np
 import pytest
 
 from orad import cli, report
 from orad.algos import ALGORITHMS
-from orad.algos.common import UPDATE_METRICS, Algorithm
+from orad.algos.common import Algorithm
 from orad.attacks import ATTACKS, AUXILIARIES, REGISTRY, TRAINING_ATTACKS, Attack
-from orad.defenses import DEFENSES, DefenseConfig, make_defense
-from test_algorithms import OBS, _config, _random_data
+from orad.defenses import DEFENSES, DefenseConfig
 
 
 @pytest.mark.parametrize("name", sorted(ALGORITHMS))
@@ -29,10 +27,7 @@ def test_every_algorithm_meets_the_registry_contract(name):
         assert field.metadata.get("help"), (name, field.name)
     with pytest.raises(Exception):
         dataclasses.replace(config, batch_size=0).validate()
-    _, tiny = _config(name)
-    state = algo.init(tiny, jax.random.key(0), OBS, 2)
-    _, metrics = jax.jit(lambda s: algo.update(tiny, s, _random_data(), make_defense(DefenseConfig(), algo, tiny)))(state)
-    assert set(UPDATE_METRICS) | set(algo.shown_metrics) <= set(metrics), (name, sorted(metrics))
+    # its update's contract (its metrics among them): test_algorithms.test_update_contract and test_algo_reference
     assert algo.actor_divergence == ("gaussian_kl" if algo.action_distribution else "squared_distance")
 
 

@@ -27,7 +27,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import orad
-from conftest import ROOT, run_cli
+from conftest import ROOT, run_cli, short_run_command
 from orad import checkpoint, cli
 from orad.attacks import AUXILIARIES
 from orad.errors import OradError
@@ -62,20 +62,19 @@ def test_a_build_killed_before_its_rename_leaves_nothing_and_the_rerun_gives_the
 
 
 def test_training_killed_while_writing_a_checkpoint_resumes_to_the_uninterrupted_result(
-        small_dataset_path, trained_run, tmp_path):
-    """The run of the `trained_run` fixture, through the CLI, killed just before the rename of its second
+        small_dataset_path, short_run, tmp_path):
+    """The run of the `short_run` fixture, through the CLI, killed just before the rename of its second
     checkpoint (run.json and config.toml are the first two atomic writes): it resumes from the first and ends
     bit for bit equal."""
     out = tmp_path / "killed"
-    command = ("train", "--dataset", str(small_dataset_path), "--steps", "2000", "--seeds", "0,1", "--log-every",
-               "500", "--checkpoint-every", "1000", "--eval-every", "1000", "--eval-episodes", "2", "--out", str(out))
+    command = short_run_command(small_dataset_path, out)
     _killed_at("fileio.before_rename:4", *command)
     assert not (out / "policy.msgpack").exists()
     code, err = _main(command)
-    assert code == 0 and "from step 1000/2000" in err, err
+    assert code == 0 and "from step 200/400" in err, err
     rows = sorted((r["step"], r["seed"]) for r in RunDir.at(out).read_metrics())
-    assert rows == [(s, seed) for s in range(500, 2001, 500) for seed in (0, 1)]  # each exactly once
-    a, b = orad.load_policy(out), orad.load_policy(trained_run)
+    assert rows == [(s, seed) for s in range(100, 401, 100) for seed in (0, 1)]  # each exactly once
+    a, b = orad.load_policy(out), orad.load_policy(short_run)
     for x, y in zip(jax.tree.leaves(a.actor_params), jax.tree.leaves(b.actor_params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

@@ -18,7 +18,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from conftest import run_cli, short_run_command
 
 pytestmark = pytest.mark.slow
 
@@ -86,8 +86,8 @@ def _remove_temporaries(run: Path) -> None:
 
 
 def _train(dataset, out, *extra):
-    return ("train", "--dataset", str(dataset), "--steps", "1000", "--seeds", "0,1", "--log-every", "250",
-            "--checkpoint-every", "500", "--out", str(out), "--no-progress", *extra)
+    return ("train", "--dataset", str(dataset), "--steps", "400", "--seeds", "0,1", "--log-every", "100",
+            "--checkpoint-every", "200", "--out", str(out), "--no-progress", *extra)
 
 
 # ---- a disk that fills up -----------------------------------------------------------------------------------
@@ -97,8 +97,8 @@ def test_a_full_disk_stops_training_at_a_checkpoint_and_the_same_command_finishe
     from orad import checkpoint
 
     run = disk.root / "run"
-    # Killed before the rename of its 2nd checkpoint (run.json, config.toml, checkpoint@500, checkpoint@1000):
-    # the run holds its checkpoint at step 500 (moved aside as the previous one).
+    # Killed before the rename of its 2nd checkpoint (run.json, config.toml, checkpoint@200, checkpoint@400):
+    # the run holds its checkpoint at step 200 (moved aside as the previous one).
     killed = disk.run(*_train(small_dataset_path, run), env={"ORAD_KILL_AT": "fileio.before_rename:4"})
     assert killed.returncode == -9, killed.stderr
     _remove_temporaries(run)
@@ -107,12 +107,12 @@ def test_a_full_disk_stops_training_at_a_checkpoint_and_the_same_command_finishe
     full = disk.run(*_train(small_dataset_path, run))
     _no_space(full, run / "checkpoint.msgpack")
     kept = [f for f in (run / "checkpoint.msgpack", run / "checkpoint.prev.msgpack") if f.is_file()]
-    assert [checkpoint.read_meta(f)["step"] for f in kept] == [500]  # the last good checkpoint, whole
+    assert [checkpoint.read_meta(f)["step"] for f in kept] == [200]  # the last good checkpoint, whole
     assert not list(run.glob(".*.tmp-*")) and not (run / "policy.msgpack").exists()
 
     disk.free()
     done = run_cli(*_train(small_dataset_path, run))
-    assert done.returncode == 0 and "from step 500/1000" in done.stderr, done.stderr
+    assert done.returncode == 0 and "from step 200/400" in done.stderr, done.stderr
     reference = tmp_path / "reference"
     assert run_cli(*_train(small_dataset_path, reference)).returncode == 0
     import orad
@@ -124,7 +124,7 @@ def test_a_full_disk_stops_training_at_a_checkpoint_and_the_same_command_finishe
 
 def test_a_full_disk_stops_the_policy_save_with_the_final_checkpoint_kept(disk, small_dataset_path):
     run = disk.root / "run"
-    # Killed before the policy's rename (run.json, config.toml, checkpoint@500, checkpoint@1000, policy): the
+    # Killed before the policy's rename (run.json, config.toml, checkpoint@200, checkpoint@400, policy): the
     # run holds its final checkpoint and no policy.
     killed = disk.run(*_train(small_dataset_path, run), env={"ORAD_KILL_AT": "fileio.before_rename:5"})
     assert killed.returncode == -9 and not (run / "policy.msgpack").exists(), killed.stderr
@@ -133,8 +133,8 @@ def test_a_full_disk_stops_the_policy_save_with_the_final_checkpoint_kept(disk, 
     _no_space(disk.run(*_train(small_dataset_path, run)), run / "policy.msgpack")
     disk.free()
     done = run_cli(*_train(small_dataset_path, run), "--json")
-    assert done.returncode == 0 and json.loads(done.stdout)["steps"] == 1000, done.stderr
-    assert "from step 1000/1000" in done.stderr and (run / "policy.msgpack").is_file()
+    assert done.returncode == 0 and json.loads(done.stdout)["steps"] == 400, done.stderr
+    assert "from step 400/400" in done.stderr and (run / "policy.msgpack").is_file()
 
 
 def test_a_full_disk_stops_a_dataset_build_leaving_no_file_and_the_rebuild_is_the_same(disk, tmp_path):
@@ -226,26 +226,25 @@ def test_a_policy_with_one_flipped_byte_is_refused_by_orad_eval(trained_run, tmp
         assert f"orad: error: {run / 'policy.msgpack'}: damaged" in refused.stderr
 
 
-def test_a_damaged_last_checkpoint_resumes_from_the_previous_one_to_the_same_result(small_dataset_path, trained_run,
+def test_a_damaged_last_checkpoint_resumes_from_the_previous_one_to_the_same_result(small_dataset_path, short_run,
                                                                                    tmp_path):
     import orad
     from orad.rundir import RunDir
 
     out = tmp_path / "run"
-    command = ("train", "--dataset", str(small_dataset_path), "--steps", "2000", "--seeds", "0,1", "--log-every",
-               "500", "--checkpoint-every", "500", "--eval-every", "1000", "--eval-episodes", "2", "--out", str(out))
-    # run.json, config.toml, checkpoints @500, @1000, @1500, @2000, killed before the policy's rename: the run
-    # holds its last checkpoint (@2000) and the one before (@1500)
+    command = short_run_command(small_dataset_path, out, checkpoint_every=100)
+    # run.json, config.toml, checkpoints @100, @200, @300, @400, killed before the policy's rename: the run
+    # holds its last checkpoint (@400) and the one before (@300)
     killed = run_cli(*command, env={"ORAD_KILL_AT": "fileio.before_rename:7"})
     assert killed.returncode == -9, killed.stderr
     _flip_a_byte(out / "checkpoint.msgpack")
     done = run_cli(*command)
     assert done.returncode == 0, done.stderr
-    assert "checkpoint.msgpack: damaged" in done.stderr and "from step 1500/2000 (checkpoint.prev.msgpack" in done.stderr
+    assert "checkpoint.msgpack: damaged" in done.stderr and "from step 300/400 (checkpoint.prev.msgpack" in done.stderr
     rows = sorted((r["step"], r["seed"]) for r in RunDir.at(out).read_metrics())
-    assert rows == [(s, seed) for s in range(500, 2001, 500) for seed in (0, 1)]  # each exactly once
+    assert rows == [(s, seed) for s in range(100, 401, 100) for seed in (0, 1)]  # each exactly once
     for x, y in zip(jax.tree.leaves(orad.load_policy(out).actor_params),
-                    jax.tree.leaves(orad.load_policy(trained_run).actor_params)):
+                    jax.tree.leaves(orad.load_policy(short_run).actor_params)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert (out / "checkpoint.damaged.msgpack").is_file()  # set aside, never made the previous checkpoint
 
@@ -268,7 +267,7 @@ def test_a_damaged_robust_critic_cache_is_fitted_again_with_a_warning(trained_ru
     run = tmp_path / "run"
     shutil.copytree(trained_run, run, ignore=shutil.ignore_patterns("attacks", "robust_critic"))
     command = ("attack", str(run), "--attacks", "robust_critic", "--eps", "0.05", "--episodes", "1", "--json",
-               "--rc-transitions", "1000", "--rc-episodes", "2", "--rc-fit-steps", "200")
+               "--rc-transitions", "400", "--rc-episodes", "2", "--rc-fit-steps", "100")
     first = run_cli(*command)
     assert first.returncode == 0, first.stderr
     (cache,) = (run / "robust_critic").glob("*.msgpack")

@@ -93,8 +93,8 @@ def test_updates_reduce_the_critic_loss_on_a_fixed_problem():
     state = init_state(get_algorithm("td3bc"), config, (0,), OBS, ACT)
     chunk = make_train_chunk(get_algorithm("td3bc"), config)
     state, first = chunk(state, data, 5)
-    state, _ = chunk(state, data, 300)
-    state, later = chunk(state, data, 20)
+    for _ in range(64):  # one compiled length (5), 320 more updates
+        state, later = chunk(state, data, 5)
     assert float(later["critic_loss"][0]) < 0.2 * float(first["critic_loss"][0])
 
 

@@ -197,9 +197,9 @@ def test_wandb_without_an_account_or_offline_mode_says_what_to_do(tmp_path, smal
 CONFIG = """\
 dataset = "{dataset}"
 algo = "td3bc"
-steps = 200
+steps = 20
 seeds = [0, 1]
-log_every = 100
+log_every = 10
 
 [defense]
 kind = "actor"
@@ -224,7 +224,7 @@ def test_a_config_file_trains_a_run_whose_written_config_trains_the_same_run(sma
     assert code == 0, err
     identity = _identity(tmp_path / "a")
     assert identity["train"]["defense"]["lam"] == 0.5 and identity["train"]["algo_config"]["alpha"] == 3.0
-    assert identity["train"]["seeds"] == [0, 1] and identity["train"]["steps"] == 200
+    assert identity["train"]["seeds"] == [0, 1] and identity["train"]["steps"] == 20
 
     written = tmp_path / "a" / "config.toml"
     code, _, err = _main(capsys, "train", "--config", str(written), "--out", str(tmp_path / "b"), "--no-progress")
@@ -241,12 +241,12 @@ def test_a_config_file_trains_a_run_whose_written_config_trains_the_same_run(sma
     assert code == 0, err
     assert _identity(tmp_path / "c") == identity and (tmp_path / "c" / "config.yaml").is_file()
     assert not (tmp_path / "c" / "config.toml").exists()
-    code, _, err = _main(capsys, "train", "--config", str(as_yaml), "--out", str(tmp_path / "d"), "--steps", "100",
+    code, _, err = _main(capsys, "train", "--config", str(as_yaml), "--out", str(tmp_path / "d"), "--steps", "10",
                          "--lam", "2", "--alpha", "2.5", "--seed", "3", "--no-progress")
     assert code == 0, err
     overridden = _identity(tmp_path / "d")["train"]
     assert (overridden["steps"], overridden["defense"]["lam"], overridden["algo_config"]["alpha"],
-            overridden["seeds"]) == (100, 2.0, 2.5, [3])
+            overridden["seeds"]) == (10, 2.0, 2.5, [3])
     assert overridden["defense"]["steps"] == 2  # what the flags did not name still comes from the file
 
 

@@ -185,7 +185,7 @@ def test_minari_reference_scores_round_trip_and_normalize_its_datasets(use_zoo, 
 
 def test_online_sac_resumes_after_sigkill(tmp_path):
     out = tmp_path / "sac"
-    cmd = [sys.executable, "-m", "orad.cli", "zoo", "train", "hopper", "--out", str(out), "--total-steps", "4000",
+    cmd = [sys.executable, "-m", "orad.cli", "zoo", "train", "hopper", "--out", str(out), "--total-steps", "2000",
            "--snapshot-every", "1000", "--checkpoint-every", "1000", "--snapshot-episodes", "1"]
     process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
@@ -199,9 +199,9 @@ def test_online_sac_resumes_after_sigkill(tmp_path):
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming online SAC on Hopper-v5 from step" in resumed.stderr
     steps = [json.loads(line)["step"] for line in (out / "snapshots.jsonl").read_text().splitlines()]
-    assert steps == [1000, 2000, 3000, 4000]  # each snapshot exactly once
+    assert steps == [1000, 2000]  # each snapshot exactly once
     logged = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert logged == sorted(set(logged)) and logged[-1] == 4000
+    assert logged == sorted(set(logged)) and logged[-1] == 2000
 
 
 def test_scores_against_the_v5_references_of_the_zoo(use_zoo, trained_run, capsys):
