@@ -16,7 +16,7 @@ from orad import cli
 from orad.attacks import ATTACKS, AttackConfig, AttackModel, make_attack
 from orad.data import d4rl
 from orad.nets import CriticEnsemble, DeterministicActor
-from orad.robust_critic import RobustCriticConfig, collect, fit, robust_q
+from orad.robust_critic import FIT_CHUNKS, RobustCriticConfig, collect, fit, fit_chunk, fit_inputs, robust_q
 
 OBS, ACT = 4, 2
 _ACTOR = DeterministicActor((8,), ACT)
@@ -154,15 +154,27 @@ def test_robust_critic_smoothness_term_is_active_and_smooths_q_r(examined):
     action gap than Q_R fitted on the same buffer without it (orad <= 0.2 started the inner max at a^ = a,
     where the gradient is 0: the term was identically 0 and both fits were the same)."""
     policy, config, buffers, smoothed = examined
-    plain = fit(policy, buffers, dataclasses.replace(config, smoothing=0.0), seed=0)
     assert (smoothed.smoothness > 0).all(), smoothed.smoothness
     q = robust_q(config)
     obs, action = buffers.obs[0][:512], buffers.action[0][:512]
-    gaps = {}
-    for name, result in (("smoothed", smoothed), ("plain", plain)):
-        params = jax.tree.map(lambda p: p[0], result.params)
-        gaps[name] = _worst_action_gap(q, params, obs, action, config.action_eps, jax.random.key(7))
+    gaps = {"smoothed": _worst_action_gap(q, jax.tree.map(lambda p: p[0], smoothed.params), obs, action,
+                                          config.action_eps, jax.random.key(7)),
+            "plain": _worst_action_gap(q, _seed0_fit(policy, buffers, dataclasses.replace(config, smoothing=0.0)),
+                                       obs, action, config.action_eps, jax.random.key(7))}
     assert gaps["smoothed"] < 0.8 * gaps["plain"], gaps
+
+
+def _seed0_fit(policy, buffers, config):
+    """Seed 0's Q_R params of `fit(policy, buffers, config, seed=0)` with only seed 0 fitted: the same start,
+    the same batches (fit's key for each chunk, seed 0's row), half the work of fitting both seeds."""
+    state, transitions, next_actions = fit_inputs(policy, buffers, config, seed=0)
+    first = lambda tree: jax.tree.map(lambda x: x[:1], tree)  # noqa: E731
+    state, transitions, next_actions = first(state), first(transitions), next_actions[:1]
+    chunk, n_seeds, per_chunk = fit_chunk(config), len(policy.seeds), config.fit_steps // FIT_CHUNKS
+    for c in range(FIT_CHUNKS):
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(1), c), n_seeds * per_chunk)
+        state, _ = chunk(state, transitions, next_actions, keys.reshape(n_seeds, per_chunk)[:1])
+    return jax.tree.map(lambda p: p[0], state[0])
 
 
 @pytest.mark.slow
