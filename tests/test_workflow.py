@@ -307,16 +307,23 @@ def test_the_shipped_configs_are_the_paper_presets_runs_and_load_by_name(capsys)
 
 @pytest.fixture(scope="module")
 def four_runs(trained_run, small_dataset_path, tmp_path_factory) -> dict[str, Path]:
-    """TD3+BC (the shared 2000-step run, copied), CQL, BCQ and IQL trained briefly on the small dataset."""
+    """TD3+BC (the shared 2000-step run, copied: default-size networks), CQL, BCQ and IQL trained briefly on the
+    small dataset; CQL's and BCQ's with small networks (the exporter reads the layers' shapes; at default size
+    their training is most of this fixture's time)."""
     import orad
+    from orad.algos import get_algorithm
 
+    small = {"cql": dict(hidden=(32, 32), batch_size=64, n_actions=3),
+             "bcq": dict(hidden=(32, 32), batch_size=64, n_action_samples=3, vae_hidden=(32, 32))}
     root = tmp_path_factory.mktemp("export")
     runs = {"td3bc": root / "td3bc"}
     shutil.copytree(trained_run, runs["td3bc"])
     for algo in ("cql", "bcq", "iql"):
         runs[algo] = root / algo
+        config = get_algorithm(algo).config_cls(**small[algo]) if algo in small else None
         orad.train(orad.TrainConfig(dataset=str(small_dataset_path), algo=algo, steps=100, log_every=100,
-                                    checkpoint_every=100), runs[algo], progress=False, log=lambda _: None)
+                                    checkpoint_every=100, algo_config=config), runs[algo], progress=False,
+                   log=lambda _: None)
     return runs
 
 
