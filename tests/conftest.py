@@ -1,4 +1,5 @@
-"""Shared fixtures: an isolated $ORAD_HOME, a small built D4RL-protocol dataset, and one short trained run."""
+"""Shared fixtures: an isolated $ORAD_HOME, a small built D4RL-protocol dataset, and two short trained runs (one
+that learned a little, one to compare killed-and-resumed runs with), each built once per test session."""
 
 from __future__ import annotations
 
