@@ -16,7 +16,8 @@ from orad import cli
 from orad.attacks import ATTACKS, AttackConfig, AttackModel, make_attack
 from orad.data import d4rl
 from orad.nets import CriticEnsemble, DeterministicActor
-from orad.robust_critic import FIT_CHUNKS, RobustCriticConfig, collect, fit, fit_chunk, fit_inputs, robust_q
+from orad.robust_critic import (FIT_CHUNKS, RobustCriticConfig, chunk_step_keys, collect, fit, fit_chunk, fit_inputs,
+                                robust_q)
 
 OBS, ACT = 4, 2
 _ACTOR = DeterministicActor((8,), ACT)
@@ -172,8 +173,7 @@ def _seed0_fit(policy, buffers, config):
     state, transitions, next_actions = first(state), first(transitions), next_actions[:1]
     chunk, n_seeds, per_chunk = fit_chunk(config), len(policy.seeds), config.fit_steps // FIT_CHUNKS
     for c in range(FIT_CHUNKS):
-        keys = jax.random.split(jax.random.fold_in(jax.random.key(1), c), n_seeds * per_chunk)
-        state, _ = chunk(state, transitions, next_actions, keys.reshape(n_seeds, per_chunk)[:1])
+        state, _ = chunk(state, transitions, next_actions, chunk_step_keys(0, c, n_seeds, per_chunk)[:1])
     return jax.tree.map(lambda p: p[0], state[0])
 
 

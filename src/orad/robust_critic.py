@@ -298,6 +298,13 @@ def fit_chunk(config: RobustCriticConfig):
     return chunk
 
 
+def chunk_step_keys(seed: int, chunk: int, n_seeds: int, per_chunk: int) -> jax.Array:
+    """The TD steps' keys of one chunk of the fit, (n_seeds, per_chunk): they depend only on the chunk's index,
+    so a resumed fit draws what the uninterrupted one drew, and row s is seed s's whatever the seeds fitted."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(seed + 1), chunk), n_seeds * per_chunk)
+    return keys.reshape(n_seeds, per_chunk)
+
+
 def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: int, chunks: int = FIT_CHUNKS,
         resume=None, after_chunk=None):
     """Fit Q_R for every seed at once (vmapped): (params with a leading seed axis, and per seed and chunk the
@@ -312,10 +319,8 @@ def fit(policy: Policy, buffers: Examination, config: RobustCriticConfig, seed: 
     start, per_chunk_metrics = 0, []
     if resume is not None:
         start, state, per_chunk_metrics = resume[0], resume[1], list(resume[2])
-    base = jax.random.key(seed + 1)
     for c in range(start, chunks):
-        step_keys = jax.random.split(jax.random.fold_in(base, c), n_seeds * per_chunk).reshape(n_seeds, per_chunk)
-        state, metrics = chunk(state, transitions, next_actions, step_keys)
+        state, metrics = chunk(state, transitions, next_actions, chunk_step_keys(seed, c, n_seeds, per_chunk))
         per_chunk_metrics.append([np.asarray(m) for m in metrics])
         if after_chunk is not None:
             after_chunk(c + 1, state, per_chunk_metrics)
