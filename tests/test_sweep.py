@@ -1,22 +1,29 @@
-"""Real sweeps: pinned local worker processes and a real local Ray instance on a real SQLite store; each
-sweep is SIGKILLed mid-way (with its workers) and run again; both backends must end with the same results."""
+"""Real sweeps: pinned local worker processes, a real local Ray instance and a real two-node Ray cluster on a
+real SQLite store; each sweep is SIGKILLed mid-way (with its workers, or a node) and run again; every backend
+must end with the same results as the local sweep of `local_store`."""
 
 from __future__ import annotations
 
 import json
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 
 from conftest import run_cli
 
+if TYPE_CHECKING:
+    import psutil
+
 pytestmark = pytest.mark.slow
+RAY = str(Path(sys.executable).parent / "ray")
 
 SPEC = """
 name = "tiny"
@@ -49,6 +56,11 @@ def _contents(store) -> dict:
     with sqlite3.connect(store) as db:
         return {(label, attack, eps): score for label, attack, eps, score in db.execute(
             "SELECT label, attack, eps, normalized_mean FROM evals JOIN runs ON runs.key = evals.run_key")}
+
+
+def _before_the_widening(store) -> dict:
+    """`local_store`'s contents as its sweep made them: without the eps-0.1 scores a test adds later."""
+    return {k: v for k, v in _contents(store).items() if k[2] in (0.0, 0.05)}
 
 
 def _kill_midway_then_finish(spec, store, *options: str) -> subprocess.CompletedProcess:
@@ -349,8 +361,7 @@ def test_a_ray_sweep_killed_midway_then_restarted_gives_the_local_results_bit_fo
     done = _kill_midway_then_finish(spec, store, "--backend", "ray")
     assert "local instance on 127.0.0.1" in done.stderr  # the Ray instance listens on loopback only
     ray_results = _contents(store)
-    local_results = {k: v for k, v in _contents(local).items() if k[2] in (0.0, 0.05)}  # before the widening
-    assert len(ray_results) == 8 and ray_results == local_results  # the same runs and numbers, bit for bit
+    assert len(ray_results) == 8 and ray_results == _before_the_widening(local)  # the same numbers, bit for bit
 
 
 def test_a_vmapped_sweep_trains_seed_and_lambda_mates_as_one_program_with_the_separate_runs_numbers(
@@ -420,3 +431,144 @@ def test_a_q_r_budget_the_episodes_cannot_hold_is_refused_before_anything_trains
     assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
     assert "[eval.robust_critic] on hopper-medium-replay: robust critic: a buffer of 100000 transitions" in done.stderr
     assert "raise episodes (--rc-episodes)" in done.stderr and not (tmp_path / "s.sqlite").exists()
+
+
+# A real two-node Ray cluster, compared with `local_store` (one sweep fewer than a file of its own).
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _raylets() -> dict[int, psutil.Process]:
+    """node-manager port -> raylet process, for the raylets on this machine."""
+    import psutil  # Ray's own dependency (as the cluster's other imports): imported where the cluster test needs it
+
+    found = {}
+    for proc in psutil.process_iter(["name", "cmdline"]):
+        cmdline = proc.info["cmdline"] or []
+        if cmdline and os.path.basename(cmdline[0]) == "raylet":
+            port = next((int(a.split("=", 1)[1]) for a in cmdline if a.startswith("--node_manager_port=")), None)
+            found[port] = proc
+    return found
+
+
+@pytest.fixture
+def cluster(tmp_path, monkeypatch):
+    """A head (GCS on a free loopback port) and a second node joined with `ray start --address`, stopped and
+    cleaned up afterwards. Yields (address, the second node's raylet process)."""
+    pytest.importorskip("ray")
+    import secrets
+    import shutil
+    import tempfile
+
+    import psutil
+
+    # Ray >= 2.61 starts a cluster only with an auth token; this cluster's own, in the environment every node
+    # and driver started here inherits (never the user's ~/.ray/auth_token, which a fresh machine lacks)
+    monkeypatch.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+    temp = tempfile.mkdtemp(prefix="oradray", dir="/tmp")  # short: Ray's socket paths must fit in 107 bytes
+    port, second_manager = _free_port(), _free_port()
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    common = ["--num-cpus", "1", "--node-ip-address", "127.0.0.1", "--disable-usage-stats"]
+    head = subprocess.run([RAY, "start", "--head", "--port", str(port), "--include-dashboard", "false",
+                           "--temp-dir", temp, "--resources", '{"head_node": 1}', *common],
+                          capture_output=True, text=True, env=env, timeout=180)
+    assert head.returncode == 0, head.stderr
+    try:
+        before = set(_raylets())
+        second = subprocess.run([RAY, "start", "--address", f"127.0.0.1:{port}", "--node-manager-port",
+                                 str(second_manager), "--resources", '{"second_node": 1}', *common],
+                                capture_output=True, text=True, env=env, timeout=180)
+        assert second.returncode == 0, second.stderr
+        raylet = _raylets()[second_manager]
+        assert second_manager not in before
+        yield f"127.0.0.1:{port}", raylet
+    finally:  # this cluster's processes only (`ray stop` would also stop a user's own cluster on this machine)
+        ours = [p for p in psutil.process_iter(["cmdline"]) if temp in " ".join(p.info["cmdline"] or [])]
+        for proc in ours:
+            _kill_tree(proc)
+        psutil.wait_procs(ours, timeout=30)
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def _running(store) -> list[str]:
+    try:
+        with sqlite3.connect(store, timeout=5) as db:
+            return [r[0] for r in db.execute("SELECT worker FROM runs WHERE status='running'")]
+    except sqlite3.Error:
+        return []
+
+
+def _kill_tree(proc: psutil.Process) -> None:
+    import psutil
+
+    family = [proc, *proc.children(recursive=True)]
+    for p in family:
+        try:
+            p.send_signal(signal.SIGKILL)
+        except psutil.NoSuchProcess:
+            pass
+
+
+def _sweep(spec, store, address):
+    cmd = [sys.executable, "-m", "orad.cli", "sweep", str(spec), "--store", str(store), "--workers", "2",
+           "--backend", "ray", "--address", address]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+def _wait_for(condition, timeout: float, what: str):
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.5)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_a_sweep_on_a_two_node_ray_cluster_survives_losing_a_node_and_its_drivers_death(cluster, local_store,
+                                                                                         tmp_path):
+    """A real two-node Ray cluster on this machine (a head and a second `ray start --address` node on loopback,
+    each with one CPU), a sweep across both; the second node is SIGKILLed (its raylet and its workers) while it
+    holds a running job, and the sweep ends on the head with every run and evaluation exactly once, equal bit
+    for bit to the single-machine store. Then the head's driver is killed and started again against the same
+    cluster."""
+    address, second_raylet = cluster
+    spec, local_store_path = local_store
+    local = _before_the_widening(local_store_path)  # the single-machine reference
+
+    # Across both nodes; the second node dies while it runs a job.
+    store = tmp_path / "cluster" / "results.sqlite"
+    sweep = _sweep(spec, store, address)
+    on_second = {p.pid for p in second_raylet.children(recursive=True)}
+
+    def second_node_busy():
+        pids = {int(w.rsplit(":", 1)[1]) for w in _running(store)}
+        on_second.update(p.pid for p in second_raylet.children(recursive=True))
+        return len(pids) == 2 and pids & on_second
+
+    _wait_for(second_node_busy, 300, "a job running on each node")
+    _kill_tree(second_raylet)
+    out, err = sweep.communicate(timeout=900)
+    assert sweep.returncode == 0, err
+    assert "sweep: 4/4 done" in err
+    with sqlite3.connect(store) as db:
+        runs = db.execute("SELECT status, attempts FROM runs").fetchall()
+        evals = db.execute("SELECT run_key, attack, eps FROM evals").fetchall()
+    assert all(status == "done" for status, _ in runs) and len(runs) == 4
+    assert max(attempts for _, attempts in runs) == 2  # the job of the dead node, handed out again
+    assert len(evals) == len(set(evals)) == 4 * 2
+    assert _contents(store) == local  # the same numbers, bit for bit
+
+    # The driver killed mid-way (its tasks die with it), then started again against the same cluster.
+    again = tmp_path / "driver" / "results.sqlite"
+    sweep = _sweep(spec, again, address)
+    _wait_for(lambda: _running(again), 300, "a running job")
+    os.killpg(sweep.pid, signal.SIGKILL)
+    sweep.wait(timeout=60)
+    done = run_cli("sweep", str(spec), "--store", str(again), "--workers", "1", "--backend", "ray", "--address",
+                   address, "--json", timeout=900)
+    assert done.returncode == 0 and json.loads(done.stdout)["done"] == 4, done.stderr
+    assert _contents(again) == local
