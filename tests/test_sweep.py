@@ -13,14 +13,11 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
+import psutil  # installed with flax (orbax-checkpoint's dependency)
 import pytest
 
 from conftest import run_cli
-
-if TYPE_CHECKING:
-    import psutil
 
 pytestmark = pytest.mark.slow
 RAY = str(Path(sys.executable).parent / "ray")
@@ -443,8 +440,6 @@ def _free_port() -> int:
 
 def _raylets() -> dict[int, psutil.Process]:
     """node-manager port -> raylet process, for the raylets on this machine."""
-    import psutil  # Ray's own dependency (as the cluster's other imports): imported where the cluster test needs it
-
     found = {}
     for proc in psutil.process_iter(["name", "cmdline"]):
         cmdline = proc.info["cmdline"] or []
@@ -462,8 +457,6 @@ def cluster(tmp_path, monkeypatch):
     import secrets
     import shutil
     import tempfile
-
-    import psutil
 
     # Ray >= 2.61 starts a cluster only with an auth token; this cluster's own, in the environment every node
     # and driver started here inherits (never the user's ~/.ray/auth_token, which a fresh machine lacks)
@@ -502,8 +495,6 @@ def _running(store) -> list[str]:
 
 
 def _kill_tree(proc: psutil.Process) -> None:
-    import psutil
-
     family = [proc, *proc.children(recursive=True)]
     for p in family:
         try:
