@@ -411,6 +411,52 @@ def test_the_difference_from_the_paper_is_welchs_and_covers_the_true_difference_
     assert np.mean(covered) == pytest.approx(0.95, abs=0.02)  # 3000 trials: the binomial sd is 0.004
 
 
+def test_table1_cells_carry_the_appendix_means_welch_test_of_the_same_three_datasets(tmp_path):
+    """Table 1's IQMs have no spread, so each TD3+BC cell is also tested on the means: the paper's appendix rows of
+    walker2d expert, medium-expert and medium-replay against orad's mean of the same runs, Welch's CI computed
+    here by hand (variances of a mean of three means, Welch-Satterthwaite's degrees of freedom). Clean scores at
+    the paper's means show no difference; critic scores 40 above them differ. CQL has no appendix: no test."""
+    from orad import paper, report_paper
+    from orad.report_data import collect
+
+    walker = ["walker2d-expert", "walker2d-medium-expert", "walker2d-medium-replay"]
+    rows = {d: next(r for r in paper.appendix_rows() if r.defense == "none" and r.datasets == (d,)) for d in walker}
+    offsets = {0: -2.0, 1: 0.0, 2: 3.0}
+    scores = {("clean", 0.0): lambda d, s: rows[d].values["clean"] + offsets[s],
+              ("critic", 0.05): lambda d, s: rows[d].values["critic"] + 40.0 + 2 * offsets[s]}
+    jobs = [TrainJob(algo, d, "none", "", 0.0, s, 1000) for algo in ("td3bc", "cql") for d in walker for s in SEEDS]
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("table1", jobs)
+    while (job := store.claim()) is not None:
+        for (attack, eps), score in scores.items():
+            value = score(job.dataset, job.seed)
+            store.record_eval(job.key, attack, eps, 2, value * 30, [value - 1, value + 1], 0.5)
+        store.finish(job.key, 10.0, 100.0, "nowhere", [])
+    store.close()
+    data = collect(tmp_path / "results.sqlite")
+    comparison = report_paper.compare(data, 200)
+    cells = {(c["method"], c["evaluation"]): c for c in comparison["table1"]}
+    for (attack, eps), score in scores.items():
+        name = "clean" if attack == "clean" else f"{attack}@{eps}"
+        test = cells[("TD3+BC", name)]["appendix_mean"]
+        ours = np.array([[score(d, s) for d in walker] for s in SEEDS])
+        means, stds = [rows[d].values[attack] for d in walker], [rows[d].std[attack] for d in walker]
+        parts = [v / 9 for v in np.var(ours, axis=0, ddof=1) / 3] + [sd ** 2 / 5 / 9 for sd in stds]
+        freedom = sum(parts) ** 2 / (sum(v ** 2 / 2 for v in parts[:3]) + sum(v ** 2 / 4 for v in parts[3:]))
+        half = scipy_stats.t.ppf(0.975, freedom) * sum(parts) ** 0.5
+        assert test["paper"] == pytest.approx(np.mean(means)) and test["orad"] == pytest.approx(ours.mean())
+        d = test["difference"]
+        assert d["value"] == pytest.approx(ours.mean() - np.mean(means))
+        assert [d["low"], d["high"]] == pytest.approx([d["value"] - half, d["value"] + half])
+        assert test["verdict"] == ("no difference shown" if attack == "clean" else "orad higher: differs")
+    assert "appendix_mean" not in cells[("CQL", "clean")]
+    lines = report_paper.render(comparison, data).splitlines()
+    table1 = lines[next(i for i, line in enumerate(lines) if line.startswith("## Table 1")):]
+    assert any(line.startswith("| TD3+BC | critic@0.05 | 43.69 | -41% |") and line.endswith("orad higher: differs |")
+               for line in table1)
+    assert any(line.startswith("| CQL | clean | 55.84 | - |") and line.endswith("| - | - | - |") for line in table1)
+
+
 def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):
     """`orad report` on docs/results/quick/results.sqlite (a real store): paper_comparison.md with the
     paper's per-dataset rows for the walker2d and hopper datasets it has, and the worst-case column."""

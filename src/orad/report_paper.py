@@ -6,7 +6,9 @@ Three comparisons, each only where both sides have the same thing:
   - over the datasets both have: the paper's mean of its per-dataset means over exactly those datasets
     against orad's mean over the same datasets (never a different aggregate, such as the paper's 9-task one);
   - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
-    store has all three walker2d datasets for the algorithm.
+    store has all three walker2d datasets for the algorithm. The paper gives its IQMs without a spread, so
+    where the appendix has the same three datasets (TD3+BC) each Table 1 cell also carries the like-with-like
+    test: the appendix's mean over those datasets against orad's mean of the same runs, Welch's CI as above.
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
 way, and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
 95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std; over several
@@ -161,13 +163,30 @@ def compare(data: Collected, reps: int) -> dict:
                                        f"; this store lacks {', '.join(missing)}")
             continue
         orad_clean = (_aggregate(cells, "clean", list(table1.datasets), reps) or {}).get("iqm")
+        rows = [appendix.get((meta["defense"], d)) for d in table1.datasets] if meta["algo"] == "td3bc" else []
         for attack, name in names.items():
             estimate = _aggregate(cells, name, list(table1.datasets), reps)
             if estimate:
-                out["table1"].append({"method": method, "evaluation": name,
-                                      **_cell(table1.values[attack], table1.values["clean"], estimate, "iqm",
-                                              orad_clean, attack)})
+                cell = {"method": method, "evaluation": name,
+                        **_cell(table1.values[attack], table1.values["clean"], estimate, "iqm", orad_clean, attack)}
+                if rows and all(rows):
+                    cell["appendix_mean"] = _appendix_mean_test(score_matrix(cells, name, list(table1.datasets)),
+                                                                rows, attack)
+                out["table1"].append(cell)
     return out
+
+
+def _appendix_mean_test(matrix, rows: list, attack: str) -> dict | None:
+    """Table 1's like-with-like test: the paper's appendix means over Table 1's datasets against orad's mean of
+    the same (seeds, datasets) `matrix`, with Welch's 95% CI of orad - paper; None below MIN_RUNS seeds."""
+    if matrix is None or matrix.shape[0] < MIN_RUNS:
+        return None
+    means, stds = [r.values[attack] for r in rows], [r.std[attack] for r in rows]
+    difference, low, high, freedom = difference_interval(matrix, means, stds)
+    shown = low > 0 or high < 0
+    return {"paper": sum(means) / len(means), "orad": float(matrix.mean()),
+            "difference": {"value": difference, "low": low, "high": high, "freedom": freedom},
+            "verdict": f"orad {'higher' if difference > 0 else 'lower'}: differs" if shown else "no difference shown"}
 
 
 def _orad_text(cell: dict) -> str:
@@ -179,6 +198,12 @@ def _orad_text(cell: dict) -> str:
 
 def _interval_text(interval: list[float]) -> str:
     return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
+
+
+def _appendix_mean_text(test: dict | None) -> list[str]:
+    if test is None:
+        return ["-", "-", "-"]
+    return [f"{test['paper']:.2f} / {test['orad']:.2f}", _difference_text(test), test["verdict"]]
 
 
 def _difference_text(cell: dict) -> str:
@@ -227,10 +252,17 @@ def render(comparison: dict, data: Collected) -> str:
             "these datasets)"))
     if comparison["table1"]:
         rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", percent(c["paper_change"]), _orad_text(c),
-                 percent(c["orad_change"]), c["verdict"]] for c in comparison["table1"]]
-        parts.append(_rows_table(["method", "evaluation", "paper IQM", "paper vs clean", "orad IQM [95% CI]",
-                                  "orad vs clean", "verdict"], rows, True,
-                                 "## Table 1: IQM over walker2d expert, medium-expert and medium-replay"))
+                 percent(c["orad_change"]), c["verdict"], *_appendix_mean_text(c.get("appendix_mean"))]
+                for c in comparison["table1"]]
+        parts.append(_rows_table(
+            ["method", "evaluation", "paper IQM", "paper vs clean", "orad IQM [95% CI]", "orad vs clean",
+             "verdict (IQM)", "paper's appendix mean / orad mean, same datasets", "orad - paper [95% CI, Welch]",
+             "verdict (means)"], rows, True,
+            "## Table 1: IQM over walker2d expert, medium-expert and medium-replay\n\nThe paper gives its IQMs "
+            "without a spread, so the IQM verdict only places the paper's value against orad's bootstrap CI. The "
+            "test of a difference is on the means: the paper's appendix rows of the same three datasets (TD3+BC) "
+            "against orad's mean of the same runs, Welch's 95% CI from both sides' seeds, as in the sections "
+            "above. The paper's IQM and its appendix mean need not agree: they are two statistics of its runs."))
     if comparison["not_compared"]:
         parts += ["## Not compared", ""] + [f"- {line}" for line in comparison["not_compared"]] + [""]
     return "\n".join(parts)
