@@ -411,20 +411,33 @@ def test_the_difference_from_the_paper_is_welchs_and_covers_the_true_difference_
     assert np.mean(covered) == pytest.approx(0.95, abs=0.02)  # 3000 trials: the binomial sd is 0.004
 
 
-def test_table1_cells_carry_the_appendix_means_welch_test_of_the_same_three_datasets(tmp_path):
+def _welch_of_means(ours: np.ndarray, means: list[float], stds: list[float]) -> float:
+    """By hand: the half-width of Welch's 95% CI of the difference of two means of k per-dataset means, orad's
+    (seeds, k) scores against the paper's 5-seed means +- stds (Welch-Satterthwaite's degrees of freedom)."""
+    k, n = len(means), ours.shape[0]
+    parts = [v / n / k ** 2 for v in np.var(ours, axis=0, ddof=1)] + [sd ** 2 / 5 / k ** 2 for sd in stds]
+    freedom = sum(parts) ** 2 / (sum(v ** 2 / (n - 1) for v in parts[:k]) + sum(v ** 2 / 4 for v in parts[k:]))
+    return scipy_stats.t.ppf(0.975, freedom) * sum(parts) ** 0.5
+
+
+def test_table1_and_the_appendix_mean_rows_are_tested_on_the_means_of_the_same_datasets(tmp_path):
     """Table 1's IQMs have no spread, so each TD3+BC cell is also tested on the means: the paper's appendix rows of
     walker2d expert, medium-expert and medium-replay against orad's mean of the same runs, Welch's CI computed
-    here by hand (variances of a mean of three means, Welch-Satterthwaite's degrees of freedom). Clean scores at
-    the paper's means show no difference; critic scores 40 above them differ. CQL has no appendix: no test."""
+    here by hand. The expert table's MEAN row (its three tasks' mean) is compared once orad has all three expert
+    datasets; the medium-expert and medium-replay tables, of which the store has walker2d alone, are not. Clean
+    scores at the paper's means show no difference; critic scores 40 above them differ. CQL has no appendix."""
     from orad import paper, report_paper
     from orad.report_data import collect
 
     walker = ["walker2d-expert", "walker2d-medium-expert", "walker2d-medium-replay"]
-    rows = {d: next(r for r in paper.appendix_rows() if r.defense == "none" and r.datasets == (d,)) for d in walker}
+    expert = ["halfcheetah-expert", "hopper-expert", "walker2d-expert"]
+    rows = {d: next(r for r in paper.appendix_rows() if r.defense == "none" and r.datasets == (d,))
+            for d in walker + expert}
     offsets = {0: -2.0, 1: 0.0, 2: 3.0}
     scores = {("clean", 0.0): lambda d, s: rows[d].values["clean"] + offsets[s],
               ("critic", 0.05): lambda d, s: rows[d].values["critic"] + 40.0 + 2 * offsets[s]}
-    jobs = [TrainJob(algo, d, "none", "", 0.0, s, 1000) for algo in ("td3bc", "cql") for d in walker for s in SEEDS]
+    jobs = [TrainJob("td3bc", d, "none", "", 0.0, s, 1000) for d in dict.fromkeys(walker + expert) for s in SEEDS]
+    jobs += [TrainJob("cql", d, "none", "", 0.0, s, 1000) for d in walker for s in SEEDS]
     store = Store(tmp_path / "results.sqlite")
     store.add_jobs("table1", jobs)
     while (job := store.claim()) is not None:
@@ -435,26 +448,29 @@ def test_table1_cells_carry_the_appendix_means_welch_test_of_the_same_three_data
     store.close()
     data = collect(tmp_path / "results.sqlite")
     comparison = report_paper.compare(data, 200)
-    cells = {(c["method"], c["evaluation"]): c for c in comparison["table1"]}
+    table1 = {(c["method"], c["evaluation"]): c for c in comparison["table1"]}
+    by_type = {(c["method"], c["type"], c["evaluation"]): c for c in comparison["by_type"]}
+    assert {t for _, t, _ in by_type} == {"expert"} and {m for m, _, _ in by_type} == {"TD3+BC"}
     for (attack, eps), score in scores.items():
         name = "clean" if attack == "clean" else f"{attack}@{eps}"
-        test = cells[("TD3+BC", name)]["appendix_mean"]
-        ours = np.array([[score(d, s) for d in walker] for s in SEEDS])
-        means, stds = [rows[d].values[attack] for d in walker], [rows[d].std[attack] for d in walker]
-        parts = [v / 9 for v in np.var(ours, axis=0, ddof=1) / 3] + [sd ** 2 / 5 / 9 for sd in stds]
-        freedom = sum(parts) ** 2 / (sum(v ** 2 / 2 for v in parts[:3]) + sum(v ** 2 / 4 for v in parts[3:]))
-        half = scipy_stats.t.ppf(0.975, freedom) * sum(parts) ** 0.5
-        assert test["paper"] == pytest.approx(np.mean(means)) and test["orad"] == pytest.approx(ours.mean())
-        d = test["difference"]
-        assert d["value"] == pytest.approx(ours.mean() - np.mean(means))
-        assert [d["low"], d["high"]] == pytest.approx([d["value"] - half, d["value"] + half])
-        assert test["verdict"] == ("no difference shown" if attack == "clean" else "orad higher: differs")
-    assert "appendix_mean" not in cells[("CQL", "clean")]
+        for datasets, test in ((walker, table1[("TD3+BC", name)]["appendix_mean"]),
+                               (expert, by_type[("TD3+BC", "expert", name)])):
+            ours = np.array([[score(d, s) for d in datasets] for s in SEEDS])
+            means, stds = [rows[d].values[attack] for d in datasets], [rows[d].std[attack] for d in datasets]
+            assert test["paper"] == pytest.approx(np.mean(means))
+            assert set(test["datasets"]) == set(datasets) and test["orad"]["value"] == pytest.approx(ours.mean())
+            d, half = test["difference"], _welch_of_means(ours, means, stds)
+            assert d["value"] == pytest.approx(ours.mean() - np.mean(means))
+            assert [d["low"], d["high"]] == pytest.approx([d["value"] - half, d["value"] + half])
+            assert test["verdict"].endswith("no difference shown" if attack == "clean" else "orad higher: differs")
+    assert "appendix_mean" not in table1[("CQL", "clean")]
     lines = report_paper.render(comparison, data).splitlines()
-    table1 = lines[next(i for i, line in enumerate(lines) if line.startswith("## Table 1")):]
+    section = lines[next(i for i, line in enumerate(lines) if line.startswith("## Table 1")):]
     assert any(line.startswith("| TD3+BC | critic@0.05 | 43.69 | -41% |") and line.endswith("orad higher: differs |")
-               for line in table1)
-    assert any(line.startswith("| CQL | clean | 55.84 | - |") and line.endswith("| - | - | - |") for line in table1)
+               for line in section)
+    assert any(line.startswith("| CQL | clean | 55.84 | - |") and line.endswith("| - | - | - |") for line in section)
+    mean_row = paper.appendix_mean("none", expert)["critic"]
+    assert any(line.startswith(f"| TD3+BC | expert | critic@0.05 | {mean_row:.2f} |") for line in lines)
 
 
 def test_the_report_of_the_committed_quick_store_compares_with_the_paper(tmp_path):

@@ -1,10 +1,11 @@
 """`paper_comparison.md`: a store's numbers against the paper's own (orad.paper), cell by cell, like with like.
 
-Three comparisons, each only where both sides have the same thing:
+Four comparisons, each only where both sides have the same thing:
   - per dataset: every (method, dataset, evaluation) cell of the paper's appendix (TD3+BC, undefended and
     with each defense, mean +- std over 5 seeds) against orad's mean over seeds with its 95% bootstrap CI;
   - over the datasets both have: the paper's mean of its per-dataset means over exactly those datasets
     against orad's mean over the same datasets (never a different aggregate, such as the paper's 9-task one);
+    and per dataset type, the appendix table's own MEAN row (its three tasks' mean) where orad has all three;
   - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
     store has all three walker2d datasets for the algorithm. The paper gives its IQMs without a spread, so
     where the appendix has the same three datasets (TD3+BC) each Table 1 cell also carries the like-with-like
@@ -22,8 +23,8 @@ its seeds (its real coverage ~75%, not 95%). The paper's numbers were made at ep
 from __future__ import annotations
 
 from orad import paper, stats
-from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, evaluation_name, percent,
-                              protocol_caption, score_matrix)
+from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, dataset_type,
+                              evaluation_name, percent, protocol_caption, score_matrix)
 
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
@@ -111,6 +112,23 @@ def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, 
             "orad_change": orad_change, "verdict": verdict}
 
 
+def _mean_of_datasets(method: str, meta: dict, cells: dict, datasets: list[str], names: dict, reps: int) -> list:
+    """One method's cells of the paper's mean over `datasets` of its appendix rows against orad's mean of its
+    runs on the same datasets, with both CIs and Welch's test (per evaluation)."""
+    appendix = paper.appendix_by_dataset()
+    means = paper.appendix_mean(meta["defense"], datasets)
+    rows = [appendix[(meta["defense"], d)] for d in datasets]
+    orad_clean = (_aggregate(cells, "clean", datasets, reps) or {}).get("mean")
+    out = []
+    for attack, name in names.items():
+        estimate = _aggregate(cells, name, datasets, reps)
+        if estimate and means:
+            cell = _cell(means[attack], means["clean"], estimate, "mean", orad_clean, attack)
+            out.append({"method": method, "datasets": datasets, "evaluation": name,
+                        **_with_difference(cell, score_matrix(cells, name, datasets), rows, attack)})
+    return out
+
+
 def _method_note(meta: dict) -> str:
     expected = PAPER_TRAINING_ATTACK.get(meta["defense"])
     if expected and meta["training_attack"] != expected:
@@ -120,7 +138,7 @@ def _method_note(meta: dict) -> str:
 
 def compare(data: Collected, reps: int) -> dict:
     """Every comparable cell, grouped as in the module text; also what could not be compared and why."""
-    out: dict = {"per_dataset": [], "subset": [], "table1": [], "not_compared": []}
+    out: dict = {"per_dataset": [], "subset": [], "by_type": [], "table1": [], "not_compared": []}
     eps = paper.PAPER_EPS
     names = {"clean": "clean", **{a: evaluation_name(a, eps) for a in paper.PAPER_ATTACKS}}
     if not any(n == names["critic"] or n == names["random"] for n, _, _ in data.evaluations):
@@ -142,17 +160,12 @@ def compare(data: Collected, reps: int) -> dict:
                             "source": row.source, "paper_std": row.std[attack],
                             **_with_difference(cell, score_matrix(cells, name, [dataset]), [row], attack)})
             if len(mine) > 1:
-                means = paper.appendix_mean(meta["defense"], mine)
-                orad_clean = (_aggregate(cells, "clean", mine, reps) or {}).get("mean")
-                for attack, name in names.items():
-                    estimate = _aggregate(cells, name, mine, reps)
-                    if estimate and means:
-                        cell = _cell(means[attack], means["clean"], estimate, "mean", orad_clean, attack)
-                        rows = [appendix[(meta["defense"], d)] for d in mine]
-                        out["subset"].append({"method": method + _method_note(meta), "datasets": mine,
-                                              "evaluation": name,
-                                              **_with_difference(cell, score_matrix(cells, name, mine), rows,
-                                                                 attack)})
+                out["subset"] += _mean_of_datasets(method + _method_note(meta), meta, cells, mine, names, reps)
+            for kind in dict.fromkeys(dataset_type(d) for defense, d in appendix if defense == meta["defense"]):
+                table = [d for defense, d in appendix if defense == meta["defense"] and dataset_type(d) == kind]
+                if all(d in cells for d in table):  # the appendix table's MEAN row: its three tasks' mean
+                    out["by_type"] += [{"type": kind, **c} for c in _mean_of_datasets(
+                        method + _method_note(meta), meta, cells, table, names, reps)]
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
         if table1 is None:
@@ -163,30 +176,20 @@ def compare(data: Collected, reps: int) -> dict:
                                        f"; this store lacks {', '.join(missing)}")
             continue
         orad_clean = (_aggregate(cells, "clean", list(table1.datasets), reps) or {}).get("iqm")
-        rows = [appendix.get((meta["defense"], d)) for d in table1.datasets] if meta["algo"] == "td3bc" else []
+        # the like-with-like test of Table 1's datasets: the appendix rows' mean against orad's (TD3+BC only)
+        same = (_mean_of_datasets(method, meta, cells, list(table1.datasets), names, reps)
+                if meta["algo"] == "td3bc" and all((meta["defense"], d) in appendix for d in table1.datasets)
+                else [])
+        means = {c["evaluation"]: c for c in same}
         for attack, name in names.items():
             estimate = _aggregate(cells, name, list(table1.datasets), reps)
             if estimate:
                 cell = {"method": method, "evaluation": name,
                         **_cell(table1.values[attack], table1.values["clean"], estimate, "iqm", orad_clean, attack)}
-                if rows and all(rows):
-                    cell["appendix_mean"] = _appendix_mean_test(score_matrix(cells, name, list(table1.datasets)),
-                                                                rows, attack)
+                if name in means:
+                    cell["appendix_mean"] = means[name]
                 out["table1"].append(cell)
     return out
-
-
-def _appendix_mean_test(matrix, rows: list, attack: str) -> dict | None:
-    """Table 1's like-with-like test: the paper's appendix means over Table 1's datasets against orad's mean of
-    the same (seeds, datasets) `matrix`, with Welch's 95% CI of orad - paper; None below MIN_RUNS seeds."""
-    if matrix is None or matrix.shape[0] < MIN_RUNS:
-        return None
-    means, stds = [r.values[attack] for r in rows], [r.std[attack] for r in rows]
-    difference, low, high, freedom = difference_interval(matrix, means, stds)
-    shown = low > 0 or high < 0
-    return {"paper": sum(means) / len(means), "orad": float(matrix.mean()),
-            "difference": {"value": difference, "low": low, "high": high, "freedom": freedom},
-            "verdict": f"orad {'higher' if difference > 0 else 'lower'}: differs" if shown else "no difference shown"}
 
 
 def _orad_text(cell: dict) -> str:
@@ -200,10 +203,13 @@ def _interval_text(interval: list[float]) -> str:
     return f"[{interval[0]:.2f}, {interval[1]:.2f}]"
 
 
-def _appendix_mean_text(test: dict | None) -> list[str]:
-    if test is None:
+def _appendix_mean_text(cell: dict | None) -> list[str]:
+    """Table 1's three columns of the appendix means' test (a cell of _mean_of_datasets): the two means, Welch's
+    CI of the difference, and its verdict alone (the direction and CI placement are the IQM's columns)."""
+    if cell is None:
         return ["-", "-", "-"]
-    return [f"{test['paper']:.2f} / {test['orad']:.2f}", _difference_text(test), test["verdict"]]
+    verdict = cell["verdict"].rsplit("; ", 1)[-1] if "difference" in cell else "-"
+    return [f"{cell['paper']:.2f} / {cell['orad']['value']:.2f}", _difference_text(cell), verdict]
 
 
 def _difference_text(cell: dict) -> str:
@@ -250,6 +256,16 @@ def render(comparison: dict, data: Collected) -> str:
              "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
             "## Over the datasets both have: the mean of all runs (the paper's from its appendix rows of exactly "
             "these datasets)"))
+    if comparison["by_type"]:
+        rows = [[c["method"], c["type"], c["evaluation"], f"{c['paper']:.2f}", _interval_text(c["paper_ci"]),
+                 percent(c["paper_change"]), _orad_text(c), percent(c["orad_change"]), _difference_text(c),
+                 c["verdict"]] for c in comparison["by_type"]]
+        parts.append(_rows_table(
+            ["method", "dataset type", "evaluation", "paper MEAN row", "paper 95% CI", "paper vs clean",
+             "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
+            "## Per dataset type: the appendix tables' MEAN rows\n\nEach appendix table (expert, medium-expert, "
+            "medium-replay) ends in a MEAN row, the mean of its three tasks' means; it is compared where orad has "
+            "all three datasets of the table for the method, against orad's mean of its runs on them."))
     if comparison["table1"]:
         rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", percent(c["paper_change"]), _orad_text(c),
                  percent(c["orad_change"]), c["verdict"], *_appendix_mean_text(c.get("appendix_mean"))]
