@@ -360,6 +360,10 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     assert any("Table 1" in line and "walker2d-medium-expert" in line for line in comparison["not_compared"])
     text = (root / "paper" / "paper_comparison.md").read_text()
     assert "67.27 +- 8.77" in text and "Protocol: training steps" in text
+    attacked = [c["verdict"] for c in comparison["per_dataset"] if c["evaluation"] != "clean"]
+    higher, lower = (sum(v.endswith(f"orad {w}: differs") for v in attacked) for w in ("higher", "lower"))
+    assert higher + lower > 0 and (f"Attacked cells with Welch's test: {len(attacked)}, of which {higher + lower} "
+                                   f"differ ({higher} orad higher, {lower} orad lower)") in text
     assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()
 
 
@@ -506,6 +510,21 @@ def test_the_paper_cpu_readme_states_the_committed_stores_own_counts():
     store.close()
     done, total = counts["done"], sum(counts.values())
     assert [int(g) for g in stated.groups()] == [done, total, evals]
+
+
+def test_the_readme_states_the_committed_reports_tally_of_attacked_cells():
+    """README's count of the paper-cpu attacked per-dataset cells that differ from the paper's is the one
+    paper_comparison.md (regenerated bit for bit from the committed store by `make check-results`) states."""
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    report = (root / "docs" / "results" / "paper-cpu" / "paper_comparison.md").read_text()
+    tally = re.search(r"Attacked cells with Welch's test: (\d+), of which (\d+) differ \((\d+) orad higher, (\d+) "
+                      r"orad lower\)", report)
+    stated = re.search(r"of the (\d+) cells, (\d+) differ \((\d+) with orad higher; (\d+) lower",
+                       (root / "README.md").read_text())
+    assert tally and stated, "the report's tally or the README's statement of it is gone"
+    assert stated.groups() == tally.groups()
 
 
 def test_the_caption_names_each_q_r_fit_by_key_and_in_words():

@@ -241,11 +241,16 @@ def render(comparison: dict, data: Collected) -> str:
                  percent(c["orad_change"]), _difference_text(c), c["verdict"]]
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
+        tested = [c for c in comparison["per_dataset"] if c["evaluation"] != "clean" and "difference" in c]
+        higher = sum(c["verdict"].endswith("orad higher: differs") for c in tested)
+        lower = sum(c["verdict"].endswith("orad lower: differs") for c in tested)
         parts.append(_rows_table(
             ["method", "dataset", "evaluation", "paper mean +- std", "paper 95% CI", "paper vs clean",
              "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
             "## Per dataset: the paper's appendix (TD3+BC), mean over seeds\n\nSources: "
-            + "; ".join(sources[s]["where"] for s in used) + "."))
+            + "; ".join(sources[s]["where"] for s in used) + f".\n\nAttacked cells with Welch's test: "
+            f"{len(tested)}, of which {higher + lower} differ ({higher} orad higher, {lower} orad lower); "
+            f"{len(tested) - higher - lower} show no difference."))
     if comparison["subset"]:
         rows = [[c["method"], ", ".join(c["datasets"]), c["evaluation"], f"{c['paper']:.2f}",
                  _interval_text(c["paper_ci"]), percent(c["paper_change"]), _orad_text(c),
