@@ -5,7 +5,7 @@ Four comparisons, each only where both sides have the same thing:
     with each defense, mean +- std over 5 seeds) against orad's mean over seeds with its 95% bootstrap CI;
   - over the datasets both have: the paper's mean of its per-dataset means over exactly those datasets
     against orad's mean over the same datasets (never a different aggregate, such as the paper's 9-task one);
-    and per dataset type, the appendix table's own MEAN row (its three tasks' mean) where orad has all three;
+  - per dataset type: each appendix table's own MEAN row (its three tasks' mean) where orad has all three;
   - Table 1 (IQM over walker2d expert, medium-expert and medium-replay, all three algorithms): only when the
     store has all three walker2d datasets for the algorithm. The paper gives its IQMs without a spread, so
     where the appendix has the same three datasets (TD3+BC) each Table 1 cell also carries the like-with-like
