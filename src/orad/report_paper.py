@@ -270,7 +270,9 @@ def render(comparison: dict, data: Collected) -> str:
              "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
             "## Per dataset type: the appendix tables' MEAN rows\n\nEach appendix table (expert, medium-expert, "
             "medium-replay) ends in a MEAN row, the mean of its three tasks' means; it is compared where orad has "
-            "all three datasets of the table for the method, against orad's mean of its runs on them."))
+            "all three datasets of the table for the method, against orad's mean of its runs on them. The paper "
+            "column is computed from the task rows; the paper's printed MEAN row agrees with it to its rounding "
+            "(0.01 at most: tests/test_paper_scores.py)."))
     if comparison["table1"]:
         rows = [[c["method"], c["evaluation"], f"{c['paper']:.2f}", percent(c["paper_change"]), _orad_text(c),
                  percent(c["orad_change"]), c["verdict"], *_appendix_mean_text(c.get("appendix_mean"))]
