@@ -112,18 +112,17 @@ def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, 
             "orad_change": orad_change, "verdict": verdict}
 
 
-def _mean_of_datasets(method: str, meta: dict, cells: dict, datasets: list[str], names: dict, reps: int) -> list:
-    """One method's cells of the paper's mean over `datasets` of its appendix rows against orad's mean of its
+def _mean_of_datasets(method: str, cells: dict, rows: list, names: dict, reps: int) -> list:
+    """One method's cells of the paper's mean of its appendix `rows` (one per dataset) against orad's mean of its
     runs on the same datasets, with both CIs and Welch's test (per evaluation)."""
-    appendix = paper.appendix_by_dataset()
-    means = paper.appendix_mean(meta["defense"], datasets)
-    rows = [appendix[(meta["defense"], d)] for d in datasets]
+    datasets = [r.datasets[0] for r in rows]
+    paper_mean = {k: sum(r.values[k] for r in rows) / len(rows) for k in names}  # = paper.appendix_mean
     orad_clean = (_aggregate(cells, "clean", datasets, reps) or {}).get("mean")
     out = []
     for attack, name in names.items():
         estimate = _aggregate(cells, name, datasets, reps)
-        if estimate and means:
-            cell = _cell(means[attack], means["clean"], estimate, "mean", orad_clean, attack)
+        if estimate:
+            cell = _cell(paper_mean[attack], paper_mean["clean"], estimate, "mean", orad_clean, attack)
             out.append({"method": method, "datasets": datasets, "evaluation": name,
                         **_with_difference(cell, score_matrix(cells, name, datasets), rows, attack)})
     return out
@@ -160,12 +159,16 @@ def compare(data: Collected, reps: int) -> dict:
                             "source": row.source, "paper_std": row.std[attack],
                             **_with_difference(cell, score_matrix(cells, name, [dataset]), [row], attack)})
             if len(mine) > 1:
-                out["subset"] += _mean_of_datasets(method + _method_note(meta), meta, cells, mine, names, reps)
-            for kind in dict.fromkeys(dataset_type(d) for defense, d in appendix if defense == meta["defense"]):
-                table = [d for defense, d in appendix if defense == meta["defense"] and dataset_type(d) == kind]
-                if all(d in cells for d in table):  # the appendix table's MEAN row: its three tasks' mean
+                out["subset"] += _mean_of_datasets(method + _method_note(meta), cells,
+                                                   [appendix[(meta["defense"], d)] for d in mine], names, reps)
+            tables: dict = {}  # the appendix's tables by dataset type; each one's MEAN row is its tasks' mean
+            for (defense, d), row in appendix.items():
+                if defense == meta["defense"]:
+                    tables.setdefault(dataset_type(d), []).append(row)
+            for kind, table in tables.items():
+                if all(r.datasets[0] in cells for r in table):
                     out["by_type"] += [{"type": kind, **c} for c in _mean_of_datasets(
-                        method + _method_note(meta), meta, cells, table, names, reps)]
+                        method + _method_note(meta), cells, table, names, reps)]
         table1 = next((r for r in paper.table1_rows() if r.algo == meta["algo"] and r.defense == meta["defense"]),
                       None)
         if table1 is None:
@@ -177,7 +180,8 @@ def compare(data: Collected, reps: int) -> dict:
             continue
         orad_clean = (_aggregate(cells, "clean", list(table1.datasets), reps) or {}).get("iqm")
         # the like-with-like test of Table 1's datasets: the appendix rows' mean against orad's (TD3+BC only)
-        same = (_mean_of_datasets(method, meta, cells, list(table1.datasets), names, reps)
+        same = (_mean_of_datasets(method, cells, [appendix[(meta["defense"], d)] for d in table1.datasets], names,
+                                  reps)
                 if meta["algo"] == "td3bc" and all((meta["defense"], d) in appendix for d in table1.datasets)
                 else [])
         means = {c["evaluation"]: c for c in same}
