@@ -33,7 +33,8 @@ os.replace(copy + ".tmp", copy)
 PY
   # runs in flight whose training is done travel with the store (orad/experiments/carry.py)
   .venv/bin/python -m orad.experiments.carry pack "$copy" "$(dirname "$live")/runs" "$folder/in_flight" || exit 1
-  .venv/bin/orad report "$copy" --out "$folder" || exit 1
+  # every defense at the preset's lambda 1: the lambda panel is beside it (lambda.md), it must not choose it
+  .venv/bin/orad report "$copy" --out "$folder" --lambda 1 || exit 1
   .venv/bin/python - "$copy" <<'PY'
 import sys
 from orad.experiments.store import Store

@@ -59,6 +59,9 @@ def report(tmp_path_factory):
     held_out = run_cli("report", str(root / "results.sqlite"), "--out", str(root / "held-out"), "--reps", "300",
                        "--select", "first-seed")
     assert held_out.returncode == 0, held_out.stderr
+    fixed = run_cli("report", str(root / "results.sqlite"), "--out", str(root / "fixed"), "--reps", "300",
+                    "--lambda", "0.1")  # the lambda the paper's selection does not choose
+    assert fixed.returncode == 0, fixed.stderr
     return root, jobs, done.stdout
 
 
@@ -68,7 +71,7 @@ def _summary(root, name="paper") -> dict:
 
 def test_every_table_and_figure_is_written_and_the_report_names_them(report):
     root, _, stdout = report
-    for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "training_cost.md",
+    for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "lambda.md", "training_cost.md",
                  "paper_comparison.md", "claims.md", "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
         assert (root / "paper" / name).stat().st_size > 200, name
         assert name in stdout
@@ -127,6 +130,73 @@ def test_lambda_is_selected_on_attacked_scores_and_the_held_out_variant_leaves_s
     held_out = _summary(root, "held-out")
     assert set(held_out["lambda"][defended].values()) == {0.1}  # better on seed 0, which chooses
     assert held_out["per_task"][defended]["hopper-expert"]["clean"]["runs"] == 2
+
+
+def test_a_fixed_lambda_reports_every_defense_at_it_whatever_the_scores(report):
+    root, jobs, _ = report
+    summary = _summary(root, "fixed")
+    defended = "TD3+BC + actor defense (actor)"
+    assert summary["lambda_selection"] == "fixed" and summary["protocol"]["lambda_fixed"] == 0.1
+    assert set(summary["lambda"][defended].values()) == {0.1} and set(summary["lambda"]["TD3+BC"].values()) == {0.0}
+    at = [j for j in jobs.values() if j.defense != "none" and j.lam == 0.1 and j.dataset == "hopper-expert"]
+    assert summary["per_task"][defended]["hopper-expert"]["critic@0.05"]["mean"] == pytest.approx(
+        np.mean([_score(j, "critic", 0.05) for j in at]))
+    assert summary["per_task"][defended]["hopper-expert"]["critic@0.05"]["runs"] == 3  # no seed left out
+    caption = "lambda 0.1, 1 (0.1 fixed for every defense; 1 only in lambda.md)"
+    for name in ("table1.md", "per_task.md", "claims.md", "lambda.md"):
+        assert caption in (root / "fixed" / name).read_text(), name
+
+
+def _runs_of(jobs, dataset: str, lam: float, attack: str, eps: float) -> np.ndarray:
+    chosen = sorted((j for j in jobs.values() if j.defense != "none" and j.lam == lam and j.dataset == dataset),
+                    key=lambda j: j.seed)
+    return np.array([_score(j, attack, eps) for j in chosen])
+
+
+def test_lambda_md_sets_every_lambda_beside_the_reported_one_with_welchs_ci_over_seeds(report):
+    """Each selection's lambda.md has both lambdas of the actor defense on each dataset; the one the other
+    tables report is marked, and the other's difference from it is Welch's (scipy's, computed here)."""
+    root, jobs, _ = report
+    for folder, reported, other in (("paper", 1.0, 0.1), ("fixed", 0.1, 1.0), ("held-out", 0.1, 1.0)):
+        entries = _summary(root, folder)["lambda_sensitivity"]
+        assert [(e["method"], e["dataset"]) for e in entries] == [
+            ("TD3+BC + actor defense (actor)", d) for d in sorted(DATASETS)], folder
+        for entry in entries:
+            assert entry["reported"] == reported
+            rows = {r["lambda"]: r for r in entry["lambdas"]}
+            assert rows[reported]["reported"] and not rows[other]["reported"] and not rows[reported]["difference"]
+            assert rows[other]["runs"] == rows[reported]["runs"] == 3  # every seed, also under first-seed
+            x = _runs_of(jobs, entry["dataset"], other, "critic", 0.1)
+            y = _runs_of(jobs, entry["dataset"], reported, "critic", 0.1)
+            expected = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval()
+            got = rows[other]["difference"]["critic@0.1"]
+            assert got["value"] == pytest.approx(x.mean() - y.mean())
+            assert (got["low"], got["high"]) == pytest.approx((expected.low, expected.high))
+            assert got["shown"] == (expected.low > 0 or expected.high < 0)
+            assert rows[other]["scores"]["critic@0.1"]["mean"] == pytest.approx(x.mean())
+    text = (root / "paper" / "lambda.md").read_text()
+    assert "| 1 (reported) | 3 |" in text and "| 0.1 | 3 |" in text and "Difference from lambda 1" in text
+    from orad import paper
+
+    row = paper.appendix_by_dataset()[("actor", "walker2d-expert")]
+    walker = next(e for e in _summary(root)["lambda_sensitivity"] if e["dataset"] == "walker2d-expert")
+    assert walker["paper"]["clean"] == {"mean": row.values["clean"], "std": row.std["clean"]}
+    assert f"| the paper (searched) | 5 | {row.values['clean']:.2f} +- {row.std['clean']:.2f} |" in text
+
+
+def test_a_fixed_lambda_no_run_was_trained_at_leaves_the_defense_out_and_says_so(report, tmp_path):
+    root, _, _ = report
+    done = run_cli("report", str(root / "results.sqlite"), "--out", str(tmp_path), "--reps", "300",
+                   "--lambda", "5")
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["lambda"]) == {"TD3+BC", "CQL"}
+    assert summary["protocol"]["not_at_lambda"] == [
+        f"TD3+BC + actor defense (actor) on {d} (trained at lambda 0.1, 1)" for d in sorted(DATASETS)]
+    assert "Left out, not trained at lambda 5: TD3+BC + actor defense (actor) on hopper-expert" in (
+        tmp_path / "table1.md").read_text()
+    assert len(summary["lambda_sensitivity"]) == 3
+    assert "No lambda of this cell is reported in the other tables" in (tmp_path / "lambda.md").read_text()
 
 
 def test_robustness_curves_fall_with_eps_and_the_defense_improves_under_attack(report):
@@ -243,7 +313,8 @@ def test_training_cost_is_hours_per_500k_steps_from_the_stored_rates(report):
 def test_a_store_without_finished_runs_or_with_bad_options_is_refused(tmp_path):
     empty = tmp_path / "empty.sqlite"
     Store(empty).close()
-    for args in ([str(empty)], [str(tmp_path / "missing.sqlite")], [str(empty), "--reps", "5"]):
+    for args in ([str(empty)], [str(tmp_path / "missing.sqlite")], [str(empty), "--reps", "5"],
+                 [str(empty), "--lambda", "1", "--select", "paper"]):
         done = run_cli("report", *args, "--out", str(tmp_path / "out"))
         assert done.returncode == 2 and "orad: error:" in done.stderr and "Traceback" not in done.stderr
 

@@ -4,13 +4,15 @@
 
 For each folder holding a store (results.sqlite) and its report, `orad report FOLDER/results.sqlite` is run
 from the repository root (summary.json records the store's path as given) into a temporary folder with the
-default settings, the command each folder's README gives, and every file it writes is compared byte for byte
-with the committed one, PNGs included. Exits 1 naming each file that differs, is missing, or is left from an
+lambda selection the committed summary.json records (the default, or `--select first-seed`, or `--lambda L`:
+the command each folder's README gives), and every file it writes is compared byte for byte with the committed
+one, PNGs included. Exits 1 naming each file that differs, is missing, or is left from an
 older report, with the command that brings the folder up to date; CI runs it (`make check-results`).
 """
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import tempfile
@@ -22,14 +24,24 @@ ROOT = Path(__file__).resolve().parents[2]
 RESULTS = ROOT / "docs" / "results"
 
 
+def selection_options(folder: Path) -> list[str]:
+    """The `orad report` options of the lambda selection the folder's committed summary.json was made with."""
+    summary = json.loads((ROOT / folder / "summary.json").read_text())
+    if summary.get("lambda_selection") == "fixed":
+        return ["--lambda", f"{summary['protocol']['lambda_fixed']:g}"]
+    if summary.get("lambda_selection") == "first-seed":
+        return ["--select", "first-seed"]
+    return []
+
+
 def check(folder: Path) -> list[str]:
     """The problems of one folder's report ([] when it regenerates exactly). `folder` is relative to the root."""
     store = folder / "results.sqlite"
     if not (ROOT / store).is_file():
         return [f"{folder}: no results.sqlite"]
     with tempfile.TemporaryDirectory(prefix="orad-report-") as out:
-        done = subprocess.run([sys.executable, "-m", "orad.cli", "report", str(store), "--out", out],
-                              capture_output=True, text=True, cwd=ROOT)
+        done = subprocess.run([sys.executable, "-m", "orad.cli", "report", str(store), "--out", out,
+                               *selection_options(folder)], capture_output=True, text=True, cwd=ROOT)
         if done.returncode != 0:
             return [f"{folder}: `orad report` failed: {done.stderr.strip()}"]
         problems = []
@@ -60,7 +72,9 @@ def main(argv: list[str]) -> int:
         if problems:
             failed = True
             print("\n".join(problems), file=sys.stderr)
-            print(f"  bring it up to date: orad report {folder / 'results.sqlite'} --out {folder}", file=sys.stderr)
+            options = "".join(" " + o for o in selection_options(folder))
+            print(f"  bring it up to date: orad report {folder / 'results.sqlite'} --out {folder}{options}",
+                  file=sys.stderr)
         else:
             print(f"{folder}: the report regenerates bit for bit from its store")
     return 1 if failed else 0

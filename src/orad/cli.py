@@ -457,9 +457,13 @@ def _sweep_status(args) -> int:
 
 
 def cmd_report(args) -> int:
+    from orad.errors import ConfigError
     from orad.report import REPORT_FILES, write_report
 
-    out = write_report(args.store, args.out, select=args.select, reps=args.reps)
+    if args.lam is not None and args.select is not None:
+        raise ConfigError("--lambda fixes the lambda of every defense, --select chooses one per dataset: give one")
+    select = "fixed" if args.lam is not None else args.select or "paper"
+    out = write_report(args.store, args.out, select=select, reps=args.reps, lam=args.lam)
     written = sorted(name for name in REPORT_FILES if (out / name).is_file())
     print(f"report written to {out}: {', '.join(written)}")
     return 0
@@ -814,6 +818,7 @@ def _add_report_command(commands) -> None:
         "                      (over the datasets every method has, at eps 0.05 when present)\n"
         "  aggregate.md/.png   IQM, mean, median with CIs per dataset type and overall\n"
         "  per_task.md         mean +- std per dataset and method, with the selected lambda\n"
+        "  lambda.md           every lambda of a method and dataset trained at several, beside the reported one\n"
         "  robustness.png      IQM against eps for each attack\n"
         "  profiles.png        performance profiles, clean and attacked\n"
         "  improvement.md      P(defended > undefended), clean and attacked\n"
@@ -827,9 +832,13 @@ def _add_report_command(commands) -> None:
     )
     report.add_argument("store", help="a results store (results.sqlite of `orad sweep`)")
     report.add_argument("--out", required=True, help="folder for the report")
-    report.add_argument("--select", default="paper", choices=("paper", "first-seed"),
-                        help="lambda selection: paper (best under attack, optimistic) or first-seed (chosen on "
-                        "seed 0, reported on the other seeds)")
+    report.add_argument("--select", default=None, choices=("paper", "first-seed"),
+                        help="lambda selection per method and dataset: paper (best under attack, optimistic; the "
+                        "default) or first-seed (chosen on seed 0, reported on the other seeds)")
+    report.add_argument("--lambda", dest="lam", type=float, default=None, metavar="L",
+                        help="report every defense at lambda L instead of selecting (a preset's single weight, "
+                        "with a sensitivity panel beside it: e.g. --lambda 1 for paper-cpu); the other lambdas are "
+                        "in lambda.md")
     report.add_argument("--reps", type=int, default=2_000,
                         help="bootstrap resamples per interval (default 2000; rliable's papers use 50000, which "
                         "takes ~25x longer)")

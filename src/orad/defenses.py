@@ -35,7 +35,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from orad.attacks import REGISTRY, TRAINING_ATTACKS, AttackConfig, AttackModel, make_attack
+from orad.attacks import REGISTRY, TRAINING_ATTACKS, AttackConfig, make_attack
 from orad.errors import ConfigError
 from orad.options import option
 

@@ -17,7 +17,9 @@ dataset type (expert, medium-replay, ...) and overall. Table 1 and the aggregate
 Lambda selection, as the paper does: for each method and dataset the lambda with the best mean score under
 attack (all attacks and eps of the store, clean excluded) is kept. This is optimistic (the same evaluations
 choose and report); `select="first-seed"` offers a held-out alternative: lambda is chosen on seed 0's
-scores and seed 0 is then left out of what is reported.
+scores and seed 0 is then left out of what is reported. `select="fixed"` with `lam` reports every defense at
+one lambda fixed in advance (a preset with one weight and a sensitivity panel beside it: the panel must not
+choose the weight of the tables). lambda.md shows every lambda the store holds, whatever the selection.
 
 Written:
     table1.md / table1.tex   IQM [95% CI] per method under clean and each attack (% change against clean)
@@ -33,6 +35,8 @@ Written:
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
     paper_comparison.md      the store against the paper's reported numbers, cell by cell (report_paper.py)
+    lambda.md                every lambda of a method and dataset trained at several, beside the reported one
+                             (report_lambda.py)
     claims.md                each claim of the paper's Section 5 about TD3+BC, reproduced / not reproduced /
                              inconclusive by CIs over seeds (the IQMs' bootstrap CIs beside them), with the rule
                              of each verdict (report_claims.py)
@@ -55,16 +59,17 @@ from orad.report_data import (  # noqa: F401 (also re-exported: orad.report is w
 # Every file a report can write. A figure with nothing to show is not written, so these are removed first: a
 # folder never mixes a new report with a figure left from an older one.
 REPORT_FILES = ("summary.json", "paper_comparison.md", "claims.md", "table1.md", "table1.tex", "aggregate.md",
-                "per_task.md", "improvement.md", "training_cost.md", "aggregate.png", "robustness.png",
+                "per_task.md", "improvement.md", "lambda.md", "training_cost.md", "aggregate.png", "robustness.png",
                 "profiles.png", "training_cost.png", "learning_curves.png")
 
 
-def write_report(store_path: str | Path, out: str | Path, select: str = "paper", reps: int = 2_000) -> Path:
+def write_report(store_path: str | Path, out: str | Path, select: str = "paper", reps: int = 2_000,
+                 lam: float | None = None) -> Path:
     """Write every table and figure of the module docstring into `out` (replacing an older report there;
-    other files are left alone); returns `out`."""
+    other files are left alone); returns `out`. `lam`: with select="fixed", the lambda of every defense."""
     if not isinstance(reps, int) or reps < 100:
         raise ConfigError(f"--reps must be an integer >= 100 (got {reps!r})")
-    data = collect(store_path, select)
+    data = collect(store_path, select, lam)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     methods = list(data.cells)
@@ -120,6 +125,9 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     from orad import report_claims
 
     summary["claims"] = report_claims.check(data, reps)
+    from orad import report_lambda
+
+    summary["lambda_sensitivity"] = report_lambda.compare(data)
 
     for name in REPORT_FILES:  # only now: a store that cannot be reported leaves the older report whole
         (out / name).unlink(missing_ok=True)
@@ -131,6 +139,7 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     (out / "aggregate.md").write_text(_aggregate_table(summary, data))
     (out / "per_task.md").write_text(_per_task(summary, data))
     (out / "improvement.md").write_text(_improvement_table(summary))
+    (out / "lambda.md").write_text(report_lambda.render(summary["lambda_sensitivity"], data))
     (out / "training_cost.md").write_text(_cost_table(summary))
     from orad import report_figures
 

@@ -63,7 +63,7 @@ def dataset_type(dataset: str) -> str:
 
 @dataclass
 class Cell:
-    """One method on one dataset, at its selected lambda."""
+    """One method on one dataset at one lambda (in `Collected.cells`: the lambda the report selected)."""
 
     lam: float
     scores: dict  # {evaluation name: {seed: normalized score}}
@@ -78,6 +78,7 @@ class Collected:
     select: str
     methods: dict = field(default_factory=dict)  # {method: {"algo", "defense", "training_attack"}}
     protocol: dict = field(default_factory=dict)  # how the numbers were made (see `_protocol`)
+    lambdas: dict = field(default_factory=dict)  # {method: {dataset: {lambda: Cell}}}: every finished lambda
 
     @property
     def attacks(self) -> list[str]:
@@ -122,10 +123,19 @@ def _builds_per_name(store_path, configs: list[dict]) -> dict[str, int]:
     return {dataset: len(found) for dataset, found in sorted(builds.items()) if len(found) > 1}
 
 
-def collect(store_path: str | Path, select: str = "paper") -> Collected:
-    """Every finished run's evaluations, grouped by method and dataset, after lambda selection."""
-    if select not in ("paper", "first-seed"):
-        raise ConfigError(f"unknown lambda selection {select!r}; valid: paper, first-seed")
+SELECTIONS = ("paper", "first-seed", "fixed")
+
+
+def collect(store_path: str | Path, select: str = "paper", lam: float | None = None) -> Collected:
+    """Every finished run's evaluations, grouped by method and dataset, after lambda selection: "paper" (the
+    best mean under attack), "first-seed" (chosen on seed 0, which is then left out) or "fixed" (every defended
+    method at `lam`, a preset's single weight; a cell not trained at it is left out and named in the caption).
+    Every finished lambda stays in `Collected.lambdas` (lambda.md)."""
+    if select not in SELECTIONS:
+        raise ConfigError(f"unknown lambda selection {select!r}; valid: {', '.join(SELECTIONS)}")
+    if (select == "fixed") != (lam is not None):
+        raise ConfigError("a fixed lambda selection needs its lambda, and only it takes one (--lambda L alone, "
+                          "without --select)")
     if not Path(store_path).is_file():
         raise ConfigError(f"{store_path}: no such results store")
     store = Store(store_path, read_only=True)  # a report never changes the store it reads
@@ -168,27 +178,44 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
     order = ["clean", *ATTACKS, WORST]  # the paper's order: random, critic, robust critic, actor
     ordered = sorted(evaluations.values(), key=lambda e: (order.index(e[1]) if e[1] in order else len(order), e[2]))
     attacked = [n for n, a, _ in ordered if a != "clean"]
+    # the worst case of every lambda's cell, not only the selected one's (lambda.md compares them)
+    ordered += _add_worst_case({(m, d, x): {d: cell} for m, ds in by_lam.items() for d, lams in ds.items()
+                                for x, cell in lams.items()}, ordered)
 
     cells: dict = defaultdict(dict)
+    not_at_lambda = []
     for method, datasets in by_lam.items():
         for dataset, lams in datasets.items():
-            def merit(lam):
+            def merit(x):
                 chosen_on = attacked or [n for n, _, _ in ordered]
-                values = [v for n in chosen_on for s, v in lams[lam].scores.get(n, {}).items()
-                          if select == "paper" or s == 0]
+                values = [v for n in chosen_on for s, v in lams[x].scores.get(n, {}).items()
+                          if select != "first-seed" or s == 0]
                 return np.mean(values) if values else -np.inf
 
-            best = lams[max(lams, key=merit)]
+            if select == "fixed" and meta[method]["defense"] != "none":
+                if lam not in lams:
+                    not_at_lambda.append(f"{method} on {dataset} (trained at lambda "
+                                         f"{', '.join(f'{x:g}' for x in sorted(lams))})")
+                    continue
+                best = lams[lam]
+            else:
+                best = lams[max(lams, key=merit)]
             if select == "first-seed":
                 best = Cell(best.lam, {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in best.scores.items()},
                             {s: r for s, r in best.runs.items() if s != 0})
             cells[method][dataset] = best
-    ordered += _add_worst_case(cells, ordered)
+    if not cells:
+        raise ConfigError(f"{store_path}: no finished cell was trained at lambda {lam:g}: "
+                          + "; ".join(not_at_lambda))
     algos = list(TITLES)
     methods = sorted(cells, key=lambda m: (next((i for i, a in enumerate(algos) if TITLES[a] == m.split(" + ")[0]),
                                                  len(algos)), " + " in m, m))
     datasets = sorted({d for ds in cells.values() for d in ds})
     protocol = _protocol(used_runs, used_evals, datasets, select)
+    if select == "fixed":
+        protocol["lambda_fixed"] = lam
+    if not_at_lambda:
+        protocol["not_at_lambda"] = sorted(not_at_lambda)
     partly_done = {cell: count for cell, count in sorted(unfinished.items()) if count[0]}
     if partly_done:  # the cells a reader could expect here and will not find (those with no run done are not)
         protocol["left_out"] = [f"{m} on {d}{f' at lambda {lam:g}' if lam else ''} ({done} of {total} runs done)"
@@ -198,8 +225,10 @@ def collect(store_path: str | Path, select: str = "paper") -> Collected:
         protocol["unequal_seeds"] = unequal
     if builds := {d: n for d, n in builds_per_name.items() if d in datasets}:
         protocol["builds_per_dataset"] = builds
+    lambdas = {m: {d: dict(sorted(lams.items())) for d, lams in sorted(by_lam[m].items())}
+               for m in [*methods, *sorted(set(by_lam) - set(methods))]}
     return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
-                     protocol)
+                     protocol, lambdas)
 
 
 def _unequal_seeds(cells: dict, methods: list[str]) -> list[str]:
@@ -310,6 +339,11 @@ def protocol_caption(protocol: dict) -> str:
         return ""
     steps = "; ".join(f"{k} {'/'.join(f'{s // 1000}k' for s in v)}" for k, v in protocol["training_steps"].items())
     lams = ", ".join(f"{x:g}" for x in protocol["lambdas"]) or "-"
+    selection = f"{protocol['lambda_selection']} selection"
+    if "lambda_fixed" in protocol:  # a preset's single weight; lambda.md has the rest
+        others = [x for x in protocol["lambdas"] if x != protocol["lambda_fixed"]]
+        selection = (f"{protocol['lambda_fixed']:g} fixed for every defense"
+                     + (f"; {', '.join(f'{x:g}' for x in others)} only in lambda.md" if others else ""))
     zoo = sorted({v.split(",")[0] for v in protocol["datasets"].values()})
     divergences = "; ".join(f"{k} {'/'.join(v)}" for k, v in protocol.get("actor_attack_divergence", {}).items())
     q_r, in_words = protocol.get("robust_critic_q_r", []), protocol.get("robust_critic_q_r_fit", {})
@@ -320,9 +354,11 @@ def protocol_caption(protocol: dict) -> str:
             f"(the paper: 5); {'/'.join(str(e) for e in protocol['episodes'])} evaluation episodes per seed; "
             f"PGD {'/'.join(str(s) for s in protocol['pgd_steps']) or '-'} steps of "
             f"{'/'.join(protocol['step_size']) or '-'} at eps {', '.join(f'{e:g}' for e in protocol['eps']) or '-'}; "
-            f"lambda {lams} ({protocol['lambda_selection']} selection); datasets: {'; '.join(zoo)}; "
+            f"lambda {lams} ({selection}); datasets: {'; '.join(zoo)}; "
             f"normalized with {protocol['normalization']}."
             + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text
+            + (" Left out, not trained at lambda " + f"{protocol.get('lambda_fixed', 0):g}: "
+               + "; ".join(protocol["not_at_lambda"]) + "." if protocol.get("not_at_lambda") else "")
             + (" Left out until all their runs are done: " + "; ".join(protocol["left_out"]) + "."
                if protocol.get("left_out") else "")
             + (" Seeds differ between datasets for " + "; ".join(protocol["unequal_seeds"]) + ": an aggregate "
