@@ -181,6 +181,17 @@ def test_lambda_md_sets_every_lambda_beside_the_reported_one_with_welchs_ci_over
     row = paper.appendix_by_dataset()[("actor", "walker2d-expert")]
     walker = next(e for e in _summary(root)["lambda_sensitivity"] if e["dataset"] == "walker2d-expert")
     assert walker["paper"]["clean"] == {"mean": row.values["clean"], "std": row.std["clean"]}
+    for r in walker["lambdas"]:  # each lambda against the paper's row: Welch's t interval, by hand
+        x = _runs_of(jobs, "walker2d-expert", r["lambda"], "critic", 0.05)
+        mean, std = row.values["critic"], row.std["critic"]
+        parts = [np.var(x, ddof=1) / len(x), std ** 2 / 5]
+        freedom = sum(parts) ** 2 / (parts[0] ** 2 / (len(x) - 1) + parts[1] ** 2 / 4)
+        half = scipy_stats.t.ppf(0.975, freedom) * np.sqrt(sum(parts))
+        got = r["paper_difference"]["critic@0.05"]
+        assert (got["value"], got["low"], got["high"]) == pytest.approx(
+            (x.mean() - mean, x.mean() - mean - half, x.mean() - mean + half))
+        assert "critic@0.1" not in r["paper_difference"]  # the paper has eps 0.05 only
+    assert "Difference from the paper's row" in text
     assert f"| the paper (searched) | 5 | {row.values['clean']:.2f} +- {row.std['clean']:.2f} |" in text
 
 

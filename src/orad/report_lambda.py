@@ -5,7 +5,8 @@ The other tables show one lambda per method and dataset (report_data.collect's s
 panel's other lambdas would be in the store and nowhere in the report. Per lambda: the mean +- std over seeds of
 every evaluation (as per_task.md), and the difference of its mean from the reported lambda's with Welch's 95% CI
 over seeds (both sides' every seed, also where the first-seed selection leaves seed 0 out of the other tables).
-Where the paper's appendix has the method and dataset (TD3+BC), its row is shown too: the paper searched lambda in
+Where the paper's appendix has the method and dataset (TD3+BC), its row is shown too, with each lambda's
+difference from it (Welch's CI, as paper_comparison.md tests a cell): the paper searched lambda in
 {0.1, 0.5, 1, 5, 10} per dataset and reports the best without saying which, so its row is at an unknown lambda.
 """
 
@@ -51,8 +52,32 @@ def compare(data: Collected) -> list[dict]:
             if meta and meta["algo"] == "td3bc" and (row := appendix.get((meta["defense"], dataset))):
                 entry["paper"] = {evaluation_name(a, paper.PAPER_EPS): {"mean": v, "std": row.std[a]}
                                   for a, v in row.values.items()}
+                for r, cell in zip(rows, lams.values()):  # each lambda against the paper's searched one
+                    r["paper_difference"] = _against_paper(cell, entry["paper"])
             out.append(entry)
     return out
+
+
+def _against_paper(cell, paper_row: dict) -> dict:
+    """Welch's 95% CI of this lambda's mean minus the paper's row, per evaluation both have (report_paper's
+    test: the paper's std taken as the sample std of its 5 seeds)."""
+    from orad.report_paper import difference_interval
+
+    out = {}
+    for name, theirs in paper_row.items():
+        seeds = cell.scores.get(name)
+        if not seeds or len(seeds) < MIN_RUNS:
+            continue
+        matrix = np.array([[seeds[s]] for s in sorted(seeds)])
+        value, low, high, _ = difference_interval(matrix, [theirs["mean"]], [theirs["std"]])
+        out[name] = {"value": value, "low": low, "high": high, "shown": low > 0 or high < 0}
+    return out
+
+
+def _difference_rows(rows: list[dict], key: str, shown: list[str]) -> list[str]:
+    return [f"| {r['lambda']:g} | " + " | ".join(
+        f"{d['value']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}]{' *' if d['shown'] else ''}"
+        if (d := r[key].get(n)) else "-" for n in shown) + " |" for r in rows if r.get(key)]
 
 
 def render(entries: list[dict], data: Collected) -> str:
@@ -68,7 +93,8 @@ def render(entries: list[dict], data: Collected) -> str:
              "CI over seeds (each side's seeds its independent runs); * marks a CI that excludes 0. These are many "
              "contrasts, and no correction for their number is applied: read a single * with care. The paper's row, "
              "where its appendix has one, is at the lambda it found best in {0.1, 0.5, 1, 5, 10}, which it does "
-             "not name (5 seeds, eps 0.05, its std as printed). " + protocol_caption(data.protocol), ""]
+             "not name (5 seeds, eps 0.05, its std as printed), and the last table of each section is every "
+             "lambda's difference from it. " + protocol_caption(data.protocol), ""]
     if not entries:
         lines.append("No method and dataset of this store has more than one lambda with all its runs done: "
                      "nothing to compare.")
@@ -92,9 +118,11 @@ def render(entries: list[dict], data: Collected) -> str:
         elif others:
             lines += [f"Difference from lambda {reported:g} (mean over seeds, Welch's 95% CI):", "",
                       "| lambda | " + " | ".join(shown) + " |", "|" + "---|" * (len(shown) + 1)]
-            for r in others:
-                lines.append(f"| {r['lambda']:g} | " + " | ".join(
-                    f"{d['value']:+.1f} [{d['low']:+.1f}, {d['high']:+.1f}]{' *' if d['shown'] else ''}"
-                    if (d := r["difference"].get(n)) else "-" for n in shown) + " |")
-            lines.append("")
+            lines += _difference_rows(others, "difference", shown) + [""]
+        if "paper" in entry:
+            columns = [n for n in shown if n in entry["paper"]]
+            lines += ["Difference from the paper's row (Welch's 95% CI; the paper's std as the sample std of its "
+                      f"{paper.PAPER_SEEDS} seeds):", "", "| lambda | " + " | ".join(columns) + " |",
+                      "|" + "---|" * (len(columns) + 1)]
+            lines += _difference_rows(entry["lambdas"], "paper_difference", columns) + [""]
     return "\n".join(lines)
