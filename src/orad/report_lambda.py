@@ -40,18 +40,18 @@ def compare(data: Collected) -> list[dict]:
                     values = np.array([seeds[s] for s in sorted(seeds)])
                     row["scores"][name] = {"mean": float(values.mean()), "std": float(values.std()),
                                            "runs": len(values)}
-                    theirs = base.scores.get(name) if base is not None and base is not cell else None
-                    if theirs and min(len(seeds), len(theirs)) >= MIN_RUNS:
-                        difference = stats.welch_difference(values, np.array([theirs[s] for s in sorted(theirs)]))
+                    reference = base.scores.get(name) if base is not None and base is not cell else None
+                    if reference and min(len(seeds), len(reference)) >= MIN_RUNS:
+                        difference = stats.welch_difference(values, np.array([reference[s] for s in sorted(reference)]))
                         shown = difference.low > 0 or difference.high < 0
                         row["difference"][name] = {**difference.as_dict(), "shown": shown}
                 rows.append(row)
             entry = {"method": method, "dataset": dataset, "reported": reported.lam if reported else None,
                      "lambdas": rows}
             meta = data.methods.get(method)
-            if meta and meta["algo"] == "td3bc" and (row := appendix.get((meta["defense"], dataset))):
-                entry["paper"] = {evaluation_name(a, paper.PAPER_EPS): {"mean": v, "std": row.std[a]}
-                                  for a, v in row.values.items()}
+            if meta and meta["algo"] == "td3bc" and (theirs := appendix.get((meta["defense"], dataset))):
+                entry["paper"] = {evaluation_name(a, paper.PAPER_EPS): {"mean": v, "std": theirs.std[a]}
+                                  for a, v in theirs.values.items()}
                 for r, cell in zip(rows, lams.values()):  # each lambda against the paper's searched one
                     r["paper_difference"] = _against_paper(cell, entry["paper"])
             out.append(entry)
