@@ -25,8 +25,10 @@ RESULTS = ROOT / "docs" / "results"
 
 
 def selection_options(folder: Path) -> list[str]:
-    """The `orad report` options of the lambda selection the folder's committed summary.json was made with."""
-    summary = json.loads((ROOT / folder / "summary.json").read_text())
+    """The `orad report` options of the lambda selection the folder's committed summary.json was made with
+    (none without a summary.json: its report is then missing whatever the selection)."""
+    path = folder / "summary.json"
+    summary = json.loads(path.read_text()) if path.is_file() else {}
     if summary.get("lambda_selection") == "fixed":
         return ["--lambda", f"{summary['protocol']['lambda_fixed']:g}"]
     if summary.get("lambda_selection") == "first-seed":
@@ -34,19 +36,20 @@ def selection_options(folder: Path) -> list[str]:
     return []
 
 
-def check(folder: Path) -> list[str]:
-    """The problems of one folder's report ([] when it regenerates exactly). `folder` is relative to the root."""
+def check(folder: Path, options: list[str], root: Path = ROOT) -> list[str]:
+    """The problems of one folder's report ([] when it regenerates exactly), made with `options`. `folder` is
+    relative to `root`, where `orad report` runs (summary.json records the store's path as given)."""
     store = folder / "results.sqlite"
-    if not (ROOT / store).is_file():
+    if not (root / store).is_file():
         return [f"{folder}: no results.sqlite"]
     with tempfile.TemporaryDirectory(prefix="orad-report-") as out:
-        done = subprocess.run([sys.executable, "-m", "orad.cli", "report", str(store), "--out", out,
-                               *selection_options(folder)], capture_output=True, text=True, cwd=ROOT)
+        done = subprocess.run([sys.executable, "-m", "orad.cli", "report", str(store), "--out", out, *options],
+                              capture_output=True, text=True, cwd=root)
         if done.returncode != 0:
             return [f"{folder}: `orad report` failed: {done.stderr.strip()}"]
         problems = []
         for name in REPORT_FILES:
-            fresh, committed = Path(out) / name, ROOT / folder / name
+            fresh, committed = Path(out) / name, root / folder / name
             if fresh.is_file() and not committed.is_file():
                 problems.append(f"{folder / name}: missing (the report writes it)")
             elif committed.is_file() and not fresh.is_file():
@@ -54,6 +57,22 @@ def check(folder: Path) -> list[str]:
             elif fresh.is_file() and committed.read_bytes() != fresh.read_bytes():
                 problems.append(f"{folder / name}: differs from the report regenerated from {store}")
         return problems
+
+
+def check_folders(folders: list[Path], root: Path = ROOT) -> int:
+    """Check each folder (relative to `root`) and say what it found: 1 if any report does not regenerate."""
+    failed = False
+    for folder in folders:
+        options = selection_options(root / folder)
+        problems = check(folder, options, root)
+        if problems:
+            failed = True
+            print("\n".join(problems), file=sys.stderr)
+            print(f"  bring it up to date: orad report {folder / 'results.sqlite'} --out {folder}"
+                  + "".join(" " + o for o in options), file=sys.stderr)
+        else:
+            print(f"{folder}: the report regenerates bit for bit from its store")
+    return 1 if failed else 0
 
 
 def main(argv: list[str]) -> int:
@@ -66,18 +85,7 @@ def main(argv: list[str]) -> int:
     if not folders:
         print("no report folders found", file=sys.stderr)
         return 2
-    failed = False
-    for folder in folders:
-        problems = check(folder)
-        if problems:
-            failed = True
-            print("\n".join(problems), file=sys.stderr)
-            options = "".join(" " + o for o in selection_options(folder))
-            print(f"  bring it up to date: orad report {folder / 'results.sqlite'} --out {folder}{options}",
-                  file=sys.stderr)
-        else:
-            print(f"{folder}: the report regenerates bit for bit from its store")
-    return 1 if failed else 0
+    return check_folders(folders)
 
 
 if __name__ == "__main__":

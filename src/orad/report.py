@@ -109,8 +109,7 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
         summary["robustness"][m] = curves
     for m in methods:
         summary["per_task"][m] = {
-            d: {n: {"mean": float(np.mean(list(v.values()))), "std": float(np.std(list(v.values()))), "runs": len(v)}
-                for n, v in cell.scores.items()} for d, cell in data.cells[m].items()}
+            d: {n: cell.mean_std(n) for n in cell.scores} for d, cell in data.cells[m].items()}
         runs = [r for cell in data.cells[m].values() for r in cell.runs.values() if r["updates_per_s"]]
         if runs:
             by_machine: dict = {}
@@ -249,6 +248,8 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
     where that excludes 0. `appendix`: the paper's appendix rows by (defense, dataset)."""
     from orad.report_paper import paper_parts  # the paper's side of every Welch interval against it
 
+    if not attacks:  # a store with clean scores only: no attack to set the defense against
+        return {}
     level = 1 - 0.05 / len(attacks)
     meta = data.methods[m]
     paper_rows = (None, None)
@@ -275,7 +276,8 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
             entry["paper"] = {"x": defended.values[attack], "y": undefended.values[attack],
                               "difference": {"value": theirs, "low": low, "high": high},
                               "gap": {"value": gap, "low": gap_low, "high": gap_high},
-                              "differs": "differs" if gap_low > 0 or gap_high < 0 else "no difference shown"}
+                              "differs": "differs" if stats.Estimate(gap, gap_low, gap_high).excludes_zero
+                              else "no difference shown"}
         out[name] = entry
     return out
 

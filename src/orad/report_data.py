@@ -69,6 +69,12 @@ class Cell:
     scores: dict  # {evaluation name: {seed: normalized score}}
     runs: dict = field(default_factory=dict)  # {seed: {"wall_clock_s", "updates_per_s", "steps", "curve", "machine"}}
 
+    def mean_std(self, name: str) -> dict:
+        """Mean and std (ddof 0, numpy's default) over seeds of one evaluation, as per_task.md and lambda.md
+        show them, with the number of runs."""
+        values = np.array(list(self.scores[name].values()))
+        return {"mean": float(values.mean()), "std": float(values.std()), "runs": len(values)}
+
 
 @dataclass
 class Collected:

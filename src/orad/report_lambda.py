@@ -37,14 +37,12 @@ def compare(data: Collected) -> list[dict]:
                     seeds = cell.scores.get(name)
                     if not seeds:
                         continue
+                    row["scores"][name] = cell.mean_std(name)
                     values = np.array([seeds[s] for s in sorted(seeds)])
-                    row["scores"][name] = {"mean": float(values.mean()), "std": float(values.std()),
-                                           "runs": len(values)}
                     reference = base.scores.get(name) if base is not None and base is not cell else None
                     if reference and min(len(seeds), len(reference)) >= MIN_RUNS:
                         difference = stats.welch_difference(values, np.array([reference[s] for s in sorted(reference)]))
-                        shown = difference.low > 0 or difference.high < 0
-                        row["difference"][name] = {**difference.as_dict(), "shown": shown}
+                        row["difference"][name] = {**difference.as_dict(), "shown": difference.excludes_zero}
                 rows.append(row)
             entry = {"method": method, "dataset": dataset, "reported": reported.lam if reported else None,
                      "lambdas": rows}
@@ -70,7 +68,7 @@ def _against_paper(cell, paper_row: dict) -> dict:
             continue
         matrix = np.array([[seeds[s]] for s in sorted(seeds)])
         value, low, high, _ = difference_interval(matrix, [theirs["mean"]], [theirs["std"]])
-        out[name] = {"value": value, "low": low, "high": high, "shown": low > 0 or high < 0}
+        out[name] = {"value": value, "low": low, "high": high, "shown": stats.Estimate(value, low, high).excludes_zero}
     return out
 
 

@@ -93,7 +93,7 @@ def _with_difference(cell: dict, matrix, rows: list, attack: str) -> dict:
     if cell["runs"] >= MIN_RUNS:
         difference, d_low, d_high, freedom = difference_interval(matrix, means, stds)
         cell["difference"] = {"value": difference, "low": d_low, "high": d_high, "freedom": freedom}
-        shown = d_low > 0 or d_high < 0
+        shown = stats.Estimate(difference, d_low, d_high).excludes_zero
         cell["verdict"] += "; " + ((f"orad {'higher' if difference > 0 else 'lower'}: differs") if shown
                                    else "no difference shown")
     return cell

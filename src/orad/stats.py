@@ -39,6 +39,11 @@ class Estimate:
     def as_dict(self) -> dict:
         return {"value": self.value, "low": self.low, "high": self.high}
 
+    @property
+    def excludes_zero(self) -> bool:
+        """A difference whose CI lies wholly above or below 0: the only case a report calls 'shown'."""
+        return self.low > 0 or self.high < 0
+
 
 def _check(scores: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     if not scores:
