@@ -210,6 +210,38 @@ def test_a_fixed_lambda_no_run_was_trained_at_leaves_the_defense_out_and_says_so
     assert "No lambda of this cell is reported in the other tables" in (tmp_path / "lambda.md").read_text()
 
 
+def test_the_held_out_selection_leaves_out_a_cell_with_seed_0_alone_and_refuses_a_store_of_them(tmp_path):
+    """first-seed chooses lambda on seed 0 and reports the other seeds: a cell with seed 0 alone has nothing to
+    report (it once gave a table of dashes and NaN warnings), so it is left out and named; all such: an error."""
+    from orad.report_data import collect, protocol_caption
+
+    jobs = [TrainJob("td3bc", "hopper-medium", "none", "", 0.0, s, 1000) for s in (0, 1)]
+    jobs.append(TrainJob("td3bc", "hopper-medium", "actor", "actor", 1.0, 0, 1000))
+    store = Store(tmp_path / "seeds.sqlite")
+    store.add_jobs("seeds", jobs)
+    while (job := store.claim()) is not None:
+        store.record_eval(job.key, "clean", 0.0, 2, 900.0, [30.0, 31.0], 0.5)
+        store.record_eval(job.key, "critic", 0.05, 2, 600.0, [20.0, 21.0], 0.5)
+        store.finish(job.key, 1.0, 1000.0, "nowhere", None)
+    store.close()
+    data = collect(tmp_path / "seeds.sqlite", select="first-seed")
+    assert list(data.cells) == ["TD3+BC"] and list(data.cells["TD3+BC"]["hopper-medium"].runs) == [1]
+    assert data.protocol["only_seed_0"] == ["TD3+BC + actor defense (actor) on hopper-medium"]
+    assert "Left out, only seed 0 finished" in protocol_caption(data.protocol)
+    assert "only_seed_0" not in collect(tmp_path / "seeds.sqlite").protocol  # the other selections report seed 0
+
+    lone = Store(tmp_path / "lone.sqlite")
+    lone.add_jobs("lone", jobs[2:])
+    job = lone.claim()
+    lone.record_eval(job.key, "clean", 0.0, 2, 900.0, [30.0, 31.0], 0.5)
+    lone.finish(job.key, 1.0, 1000.0, "nowhere", None)
+    lone.close()
+    done = run_cli("report", str(tmp_path / "lone.sqlite"), "--out", str(tmp_path / "out"), "--select", "first-seed")
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert "only seed 0 has finished for TD3+BC + actor defense (actor) on hopper-medium" in done.stderr
+    assert not (tmp_path / "out").exists()
+
+
 def test_robustness_curves_fall_with_eps_and_the_defense_improves_under_attack(report):
     root, _, _ = report
     summary = _summary(root)

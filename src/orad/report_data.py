@@ -189,7 +189,7 @@ def collect(store_path: str | Path, select: str = "paper", lam: float | None = N
                                 for x, cell in lams.items()}, ordered)
 
     cells: dict = defaultdict(dict)
-    not_at_lambda = []
+    not_at_lambda, only_seed_0 = [], []
     for method, datasets in by_lam.items():
         for dataset, lams in datasets.items():
             def merit(x):
@@ -207,9 +207,15 @@ def collect(store_path: str | Path, select: str = "paper", lam: float | None = N
             else:
                 best = lams[max(lams, key=merit)]
             if select == "first-seed":
+                if not set(best.runs) - {0}:  # seed 0 chose the lambda: reporting it would report the choice
+                    only_seed_0.append(f"{method} on {dataset}")
+                    continue
                 best = Cell(best.lam, {n: {s: v for s, v in seeds.items() if s != 0} for n, seeds in best.scores.items()},
                             {s: r for s, r in best.runs.items() if s != 0})
             cells[method][dataset] = best
+    if not cells and select == "first-seed":
+        raise ConfigError(f"{store_path}: --select first-seed chooses each lambda on seed 0 and reports the other "
+                          f"seeds, but only seed 0 has finished for " + "; ".join(sorted(only_seed_0)))
     if not cells:
         raise ConfigError(f"{store_path}: no finished cell was trained at lambda {lam:g}: "
                           + "; ".join(not_at_lambda))
@@ -222,6 +228,8 @@ def collect(store_path: str | Path, select: str = "paper", lam: float | None = N
         protocol["lambda_fixed"] = lam
     if not_at_lambda:
         protocol["not_at_lambda"] = sorted(not_at_lambda)
+    if only_seed_0:
+        protocol["only_seed_0"] = sorted(only_seed_0)
     partly_done = {cell: count for cell, count in sorted(unfinished.items()) if count[0]}
     if partly_done:  # the cells a reader could expect here and will not find (those with no run done are not)
         protocol["left_out"] = [f"{m} on {d}{f' at lambda {lam:g}' if lam else ''} ({done} of {total} runs done)"
@@ -365,6 +373,8 @@ def protocol_caption(protocol: dict) -> str:
             + (f" Actor attack maximizes: {divergences}." if divergences else "") + q_r_text
             + (" Left out, not trained at lambda " + f"{protocol.get('lambda_fixed', 0):g}: "
                + "; ".join(protocol["not_at_lambda"]) + "." if protocol.get("not_at_lambda") else "")
+            + (" Left out, only seed 0 finished (the seed the first-seed selection chooses on, so never reported): "
+               + "; ".join(protocol["only_seed_0"]) + "." if protocol.get("only_seed_0") else "")
             + (" Left out until all their runs are done: " + "; ".join(protocol["left_out"]) + "."
                if protocol.get("left_out") else "")
             + (" Seeds differ between datasets for " + "; ".join(protocol["unequal_seeds"]) + ": an aggregate "
