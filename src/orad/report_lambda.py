@@ -67,8 +67,8 @@ def _against_paper(cell, paper_row: dict) -> dict:
         if not seeds or len(seeds) < MIN_RUNS:
             continue
         matrix = np.array([[seeds[s]] for s in sorted(seeds)])
-        value, low, high, _ = difference_interval(matrix, [theirs["mean"]], [theirs["std"]])
-        out[name] = {"value": value, "low": low, "high": high, "shown": stats.Estimate(value, low, high).excludes_zero}
+        difference = stats.Estimate(*difference_interval(matrix, [theirs["mean"]], [theirs["std"]])[:3])
+        out[name] = {**difference.as_dict(), "shown": difference.excludes_zero}
     return out
 
 
