@@ -641,6 +641,39 @@ def test_the_readme_states_the_committed_reports_tally_of_attacked_cells():
     assert stated.groups() == tally.groups()
 
 
+def _quoted_intervals(text: str) -> list[tuple[str, str, str]]:
+    """Every "x [lo, hi]" a text quotes (percentages too: "-1.4% [-12.8%, +11.1%]"), as written."""
+    import re
+
+    number = r"[-+]?\d+(?:\.\d+)?"
+    return re.findall(rf"({number})%?\s*\[\s*({number})%?,\s*({number})%?\s*\]", text)
+
+
+def _states(report: list[tuple[str, str, str]], quoted: tuple[str, str, str]) -> bool:
+    """Whether some interval of the report, rounded to the quote's decimals, is the quoted one."""
+    decimals = [len(x.partition(".")[2]) for x in quoted]
+    return any(all(abs(float(r) - float(q)) <= 0.5 * 10 ** -d + 1e-9 for r, q, d in zip(row, quoted, decimals))
+               for row in report)
+
+
+def test_every_interval_the_readmes_results_section_quotes_is_one_the_committed_report_states():
+    """README's "Results so far" quotes the paper-cpu report's intervals by hand; after a publish moves them (a
+    dataset more in a pooled claim), a quote left behind would be a stale number. Each must be an interval of
+    the committed report (its *.md tables, regenerated bit for bit by `make check-results`) at the quote's
+    rounding."""
+    root = Path(__file__).resolve().parents[1]
+    folder = root / "docs" / "results" / "paper-cpu"
+    report = [row for f in sorted(folder.glob("*.md")) if f.name != "README.md"
+              for row in _quoted_intervals(f.read_text())]
+    readme = root.joinpath("README.md").read_text()
+    section = readme[readme.index("## Results so far"):readme.index("## Quickstart")]
+    quoted = _quoted_intervals(section)
+    assert len(quoted) > 20, "the results section no longer quotes the report's intervals"
+    assert _states(report, ("-29.3", "-37.2", "-21.4")) and not _states(report, ("-29.3", "-37.2", "-21.5"))
+    stale = [" ".join(q) for q in quoted if not _states(report, q)]
+    assert not stale, f"README quotes intervals the committed paper-cpu report does not state: {stale}"
+
+
 def test_the_caption_names_each_q_r_fit_by_key_and_in_words():
     """A robust-critic evaluation's protocol names its Q_R fit by key and, since 2026-12-16, in words; the caption
     of every table says both (the committed paper-cpu store, re-evaluated with the authors' 150k TD steps). A store
