@@ -478,6 +478,18 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     higher, lower = (sum(v.endswith(f"orad {w}: differs") for v in attacked) for w in ("higher", "lower"))
     assert higher + lower > 0 and (f"Attacked cells with Welch's test: {len(attacked)}, of which {higher + lower} "
                                    f"differ ({higher} orad higher, {lower} orad lower)") in text
+    # the at-a-glance grid holds each cell's difference, named where it differs, and nothing else
+    glance = text[text.index("## At a glance"):text.index("## Per dataset")].splitlines()
+    header = next(line for line in glance if line.startswith("| method | dataset |")).strip("| ").split(" | ")
+    grid = {tuple(row[:2]): dict(zip(header[2:], row[2:])) for row in
+            (line.strip("| ").split(" | ") for line in glance
+             if line.startswith("| ") and "---" not in line and not line.startswith("| method |"))}
+    for c in comparison["per_dataset"]:
+        word = c["verdict"].rsplit("; ", 1)[-1]
+        named = {"orad higher: differs": " higher", "orad lower: differs": " lower"}.get(word, "")
+        entry = f"{c['difference']['value']:+.1f}{named}" if "difference" in c else "-"
+        assert grid[(c["method"], c["dataset"])][c["evaluation"]] == entry, c
+    assert len(grid) == len({(c["method"], c["dataset"]) for c in comparison["per_dataset"]}) > 1
     assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()
 
 

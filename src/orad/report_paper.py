@@ -17,7 +17,9 @@ datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom)
 Welch's 95% CI of the difference orad - paper from both sides' seeds: both are means of a few seeds with their
 sample spread, so this is the like-with-like test, where orad's bootstrap CI over 3 seeds is only the range of
 its seeds (its real coverage ~75%, not 95%). The paper's numbers were made at eps 0.05 with PGD 5 steps of
-0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it).
+0.01, so orad's are taken at eps 0.05 (the comparison says so when the store lacks it). The per-dataset cells
+also open the file as one grid (method and dataset by evaluation, each cell's orad - paper and its verdict), so
+a reader sees where orad differs before reading the rows.
 """
 
 from __future__ import annotations
@@ -221,6 +223,34 @@ def _difference_text(cell: dict) -> str:
     return "-" if d is None else f"{d['value']:+.2f} [{d['low']:+.2f}, {d['high']:+.2f}]"
 
 
+def _differs(cell: dict) -> str | None:
+    """"higher" or "lower" where Welch's CI of orad - paper excludes 0 (the verdict's last clause), else None."""
+    return next((w for w in ("higher", "lower") if cell["verdict"].endswith(f"orad {w}: differs")), None)
+
+
+def _at_a_glance(per_dataset: list[dict]) -> str:
+    """The per-dataset section on one screen: a row per method and dataset, orad - paper in each evaluation's
+    column, named where it differs (the intervals are in the section's rows)."""
+    evaluations = list(dict.fromkeys(c["evaluation"] for c in per_dataset))
+    grid: dict = {}
+    for c in per_dataset:
+        grid.setdefault((c["method"], c["dataset"]), {})[c["evaluation"]] = c
+
+    def entry(cell: dict | None) -> str:
+        if cell is None or "difference" not in cell:
+            return "-"
+        word = _differs(cell)
+        return f"{cell['difference']['value']:+.1f}" + (f" {word}" if word else "")
+
+    rows = [[method, dataset, *(entry(by_name.get(n)) for n in evaluations)]
+            for (method, dataset), by_name in grid.items()]
+    return _rows_table(
+        ["method", "dataset", *evaluations], rows, True,
+        "## At a glance: orad - paper per dataset\n\nEach entry is the difference of means orad - paper of one cell "
+        "of the next section, followed by 'higher' or 'lower' where Welch's 95% CI of it excludes 0 (blank: no "
+        "difference shown; '-': one run, no test). The intervals and the paper's rows are in the next section.")
+
+
 def render(comparison: dict, data: Collected) -> str:
     caption = protocol_caption(data.protocol)
     paper_protocol = (f"The paper: D4RL v2 datasets (gym, mujoco-py), {paper.PAPER_STEPS // 1000}k steps, "
@@ -246,8 +276,9 @@ def render(comparison: dict, data: Collected) -> str:
                 for c in comparison["per_dataset"]]
         used = sorted({c["source"] for c in comparison["per_dataset"]})
         tested = [c for c in comparison["per_dataset"] if c["evaluation"] != "clean" and "difference" in c]
-        higher = sum(c["verdict"].endswith("orad higher: differs") for c in tested)
-        lower = sum(c["verdict"].endswith("orad lower: differs") for c in tested)
+        higher = sum(_differs(c) == "higher" for c in tested)
+        lower = sum(_differs(c) == "lower" for c in tested)
+        parts.append(_at_a_glance(comparison["per_dataset"]))
         parts.append(_rows_table(
             ["method", "dataset", "evaluation", "paper mean +- std", "paper 95% CI", "paper vs clean",
              "orad mean [95% CI]", "orad vs clean", "orad - paper [95% CI, Welch]", "verdict"], rows, True,
