@@ -493,6 +493,43 @@ def test_paper_comparison_sets_each_cell_against_the_papers_own_row(report):
     assert "Protocol: training steps TD3+BC 1k; CQL 1k" in (root / "paper" / "table1.md").read_text()
 
 
+def test_a_cells_direction_is_claimed_only_where_both_changes_from_clean_are_shown():
+    """orad's change from clean is the paired t test over its runs (scipy's ttest_rel), the paper's Welch's from
+    its row's mean and std (ttest_ind_from_stats); a side is called up or down only where its 95% CI excludes 0,
+    so 'same direction' and 'OPPOSITE direction' need both changes shown."""
+    from orad import paper
+    from orad.report_data import Cell
+    from orad.report_paper import _direction, orad_change_test, paper_change_test
+    from orad.stats import Estimate
+
+    clean = {0: 80.0, 1: 70.0, 2: 90.0}
+    attacked = {"critic@0.05": {0: 71.0, 1: 64.0, 2: 79.0},  # -9, -6, -11: shown (p ~ 0.03)
+                "random@0.05": {0: 82.0, 1: 66.0, 2: 90.5}}  # +2, -4, +0.5: not shown
+    cells = {"d": Cell(lam=1.0, scores={"clean": clean, **attacked})}
+    for name, scores in attacked.items():
+        change = orad_change_test(cells, name, ["d"])
+        test = scipy_stats.ttest_rel(list(scores.values()), list(clean.values()))
+        assert change.value == pytest.approx(np.mean(list(scores.values())) - np.mean(list(clean.values())))
+        assert change.excludes_zero == (test.pvalue < 0.05), name
+        half = scipy_stats.t.ppf(0.975, 2) * change.value / test.statistic
+        assert [change.low, change.high] == pytest.approx([change.value - abs(half), change.value + abs(half)])
+    one_run = {"d": Cell(lam=1.0, scores={"clean": {0: 80.0}, "critic@0.05": {0: 71.0}})}
+    assert orad_change_test(one_run, "critic@0.05", ["d"]) is None
+    for defense, dataset, attack in (("none", "walker2d-expert", "critic"), ("none", "hopper-expert", "random")):
+        row = next(r for r in paper.appendix_rows() if r.defense == defense and r.datasets == (dataset,))
+        change = paper_change_test([row], attack)
+        test = scipy_stats.ttest_ind_from_stats(row.values[attack], row.std[attack], 5, row.values["clean"],
+                                                row.std["clean"], 5, equal_var=False)
+        assert change.value == pytest.approx(row.values[attack] - row.values["clean"])
+        assert change.excludes_zero == (test.pvalue < 0.05), (dataset, attack)
+    down, up, neither = Estimate(-5.0, -8.0, -2.0), Estimate(4.0, 1.0, 7.0), Estimate(-1.0, -3.0, 1.0)
+    assert _direction(down, down) == "same direction" and _direction(up, down) == "OPPOSITE direction"
+    assert _direction(down, neither) == "paper down, orad's change not shown"
+    assert _direction(neither, up) == "orad up, paper's change not shown"
+    assert _direction(neither, neither) == "neither change shown"
+    assert _direction(down, None) == "paper down" and _direction(neither, None) == "paper's change not shown"
+
+
 def test_the_papers_interval_of_a_mean_of_means_covers_its_true_value_95_percent_of_the_time():
     """paper_interval from 5-seed means +- sample stds: one dataset gives the textbook t interval; equal stds over
     k datasets give t(4k) s / sqrt(5k) (the pooled case); and for unequal spreads its coverage of the true mean
@@ -773,6 +810,8 @@ def test_a_one_seed_cell_is_compared_with_the_paper_without_a_ci(tmp_path):
     assert done.returncode == 0, done.stderr
     cells = json.loads((tmp_path / "out" / "summary.json").read_text())["paper_comparison"]["per_dataset"]
     critic = next(c for c in cells if c["evaluation"] == "critic@0.05")
-    assert critic["runs"] == 1 and critic["verdict"] == "same direction; one run: no CI"
+    # one run has no spread to test its change from clean: only the paper's change is read
+    assert critic["runs"] == 1 and critic["verdict"] == "paper down; one run: no CI"
+    assert critic["orad_change_test"] is None and critic["paper_change_test"]["high"] < 0
     text = (tmp_path / "out" / "paper_comparison.md").read_text()
     assert f"{_score(jobs[0], 'critic', 0.05):.2f} (1 run)" in text and "orad's CI" not in text

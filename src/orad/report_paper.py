@@ -11,7 +11,8 @@ Four comparisons, each only where both sides have the same thing:
     where the appendix has the same three datasets (TD3+BC) each Table 1 cell also carries the like-with-like
     test: the appendix's mean over those datasets against orad's mean of the same runs, Welch's CI as above.
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
-way, and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
+way (each side's change called up or down only where its 95% CI excludes 0: orad's paired over its runs, the
+paper's from its rows' stds), and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
 95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std; over several
 datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and, the verdict that counts,
 Welch's 95% CI of the difference orad - paper from both sides' seeds: both are means of a few seeds with their
@@ -25,8 +26,8 @@ a reader sees where orad differs before reading the rows.
 from __future__ import annotations
 
 from orad import paper, stats
-from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, _aggregate, _rows_table, dataset_type,
-                              evaluation_name, percent, protocol_caption, score_matrix)
+from orad.report_data import (MIN_RUNS, Collected, _aggregate, _rows_table, dataset_type, evaluation_name, percent,
+                              pooled_matrix, protocol_caption, score_matrix)
 
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
@@ -35,18 +36,59 @@ def _change(value: float, clean: float) -> float | None:
     return value / clean - 1 if clean else None
 
 
-def _direction(paper_change: float | None, orad_change: float | None) -> str:
-    if paper_change is None or orad_change is None:
-        return ""
-    sign = lambda c: 0 if abs(c) < NO_CHANGE else (1 if c > 0 else -1)  # noqa: E731
-    p, o = sign(paper_change), sign(orad_change)
+def _sign(change: stats.Estimate | None) -> int | None:
+    """+1 or -1 where a change's 95% CI excludes 0, 0 where it does not; None where it is untested."""
+    if change is None:
+        return None
+    return (1 if change.value > 0 else -1) if change.excludes_zero else 0
+
+
+def _direction(paper_change: stats.Estimate, orad_change: stats.Estimate | None) -> str:
+    """The change against clean on both sides, each side called up or down only where its CI excludes 0, so
+    'same direction' and 'OPPOSITE direction' are claimed only where both changes are shown."""
+    word = {1: "up", -1: "down"}
+    p, o = _sign(paper_change), _sign(orad_change)
+    if o is None:  # one run: orad's change has no spread to test
+        return f"paper {word[p]}" if p else "paper's change not shown"
     if p == o:
-        return "same direction" if p else "both unchanged"
+        return "same direction" if p else "neither change shown"
     if o == 0:
-        return "orad unchanged, paper " + ("up" if p > 0 else "down")
+        return f"paper {word[p]}, orad's change not shown"
     if p == 0:
-        return "paper unchanged, orad " + ("up" if o > 0 else "down")
+        return f"orad {word[o]}, paper's change not shown"
     return "OPPOSITE direction"
+
+
+def paper_change_test(rows: list, attack: str, seeds: int = paper.PAPER_SEEDS) -> stats.Estimate:
+    """The paper's change from clean under `attack` (attacked minus clean, in points) over its appendix `rows`
+    (one per dataset: the mean of their changes), with Welch's 95% CI from the rows' stds. The appendix gives no
+    covariance of a seed's clean and attacked scores, so the two are taken as independent: where they go
+    together, as a policy's scores do, the interval is wider than a paired one, never narrower."""
+    centre = sum(r.values[attack] - r.values["clean"] for r in rows) / len(rows)
+    parts = paper_parts([r.std[attack] for r in rows], seeds) + paper_parts([r.std["clean"] for r in rows], seeds)
+    low, high, _ = stats.satterthwaite_interval(centre, parts)
+    return stats.Estimate(centre, float(low), float(high))
+
+
+def orad_change_test(cells: dict, evaluation: str, datasets: list[str]) -> stats.Estimate | None:
+    """orad's change from clean under `evaluation` over `datasets` (attacked minus clean, in points, the mean of
+    the datasets' changes) with the paired t 95% CI: each run is scored clean and attacked, so the test is on
+    the run-by-run differences, each dataset a stratum. None with fewer than MIN_RUNS runs."""
+    matrix = pooled_matrix(cells, ["clean", evaluation], datasets)
+    if matrix is None or matrix.shape[0] < MIN_RUNS:
+        return None
+    k = len(datasets)
+    return stats.compare_over_seeds([(matrix[:, k + d], matrix[:, d]) for d in range(k)], paired=True).difference
+
+
+def _tested_direction(cells: dict, evaluation: str, datasets: list[str], rows: list, attack: str) -> dict:
+    """The cell's tested changes from clean on both sides and the direction read from them (none for clean)."""
+    if attack == "clean":
+        return {}
+    paper_test, orad_test = paper_change_test(rows, attack), orad_change_test(cells, evaluation, datasets)
+    return {"paper_change_test": paper_test.as_dict(),
+            "orad_change_test": None if orad_test is None else orad_test.as_dict(),
+            "direction": _direction(paper_test, orad_test)}
 
 
 def _inside(value: float, estimate: dict) -> str:
@@ -102,16 +144,18 @@ def _with_difference(cell: dict, matrix, rows: list, attack: str) -> dict:
 
 
 def _cell(paper_value: float, paper_clean: float, aggregate: dict, metric: str, orad_clean: dict | None,
-          attack: str) -> dict:
-    """One comparison; `aggregate` is report_data._aggregate's (its `metric` estimate and its run count)."""
+          attack: str, tested: dict | None = None) -> dict:
+    """One comparison; `aggregate` is report_data._aggregate's (its `metric` estimate and its run count), `tested`
+    _tested_direction's (absent where the paper gives no spread, as for Table 1's IQMs: no direction claimed)."""
     estimate = aggregate[metric]
     paper_change = _change(paper_value, paper_clean) if attack != "clean" else None
     orad_change = _change(estimate["value"], orad_clean["value"]) if attack != "clean" and orad_clean else None
     # a bootstrap of one run per dataset has no spread: its zero-width "CI" would put every paper value outside
     inside = _inside(paper_value, estimate) if aggregate["runs"] >= MIN_RUNS else "one run: no CI"
-    verdict = "; ".join(v for v in (_direction(paper_change, orad_change), inside) if v)
+    tested = tested or {}
+    verdict = "; ".join(v for v in (tested.get("direction", ""), inside) if v)
     return {"paper": paper_value, "paper_change": paper_change, "orad": estimate, "runs": aggregate["runs"],
-            "orad_change": orad_change, "verdict": verdict}
+            "orad_change": orad_change, **tested, "verdict": verdict}
 
 
 def _mean_of_datasets(method: str, cells: dict, rows: list, names: dict, reps: int) -> list:
@@ -124,7 +168,8 @@ def _mean_of_datasets(method: str, cells: dict, rows: list, names: dict, reps: i
     for attack, name in names.items():
         estimate = _aggregate(cells, name, datasets, reps)
         if estimate:
-            cell = _cell(paper_mean[attack], paper_mean["clean"], estimate, "mean", orad_clean, attack)
+            cell = _cell(paper_mean[attack], paper_mean["clean"], estimate, "mean", orad_clean, attack,
+                         _tested_direction(cells, name, datasets, rows, attack))
             out.append({"method": method, "datasets": datasets, "evaluation": name,
                         **_with_difference(cell, score_matrix(cells, name, datasets), rows, attack)})
     return out
@@ -155,7 +200,8 @@ def compare(data: Collected, reps: int) -> dict:
                 for attack, name in names.items():
                     estimate = _aggregate(cells, name, [dataset], reps)
                     if estimate:
-                        cell = _cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack)
+                        cell = _cell(row.values[attack], row.values["clean"], estimate, "mean", orad_clean, attack,
+                                     _tested_direction(cells, name, [dataset], [row], attack))
                         out["per_dataset"].append({
                             "method": method + _method_note(meta), "dataset": dataset, "evaluation": name,
                             "source": row.source, "paper_std": row.std[attack],
@@ -211,10 +257,13 @@ def _interval_text(interval: list[float]) -> str:
 
 def _appendix_mean_text(cell: dict | None) -> list[str]:
     """Table 1's three columns of the appendix means' test (a cell of _mean_of_datasets): the two means, Welch's
-    CI of the difference, and its verdict alone (the direction and CI placement are the IQM's columns)."""
+    CI of the difference, and its verdict: the tested direction and whether the two differ (the IQM's verdict
+    places the paper's IQM against orad's CI; the paper gives its IQMs no spread, so no direction is tested on
+    them)."""
     if cell is None:
         return ["-", "-", "-"]
-    verdict = cell["verdict"].rsplit("; ", 1)[-1] if "difference" in cell else "-"
+    verdict = "; ".join(v for v in (cell.get("direction"), cell["verdict"].rsplit("; ", 1)[-1]
+                                    if "difference" in cell else None) if v) or "-"
     return [f"{cell['paper']:.2f} / {cell['orad']['value']:.2f}", _difference_text(cell), verdict]
 
 
@@ -258,10 +307,16 @@ def render(comparison: dict, data: Collected) -> str:
                       "over {0.1, 0.5, 1, 5, 10} (best reported).")
     parts = ["# orad against the paper, cell by cell", "",
              f"orad: {caption}", "", paper_protocol, "",
-             "Verdicts: the direction of the change against clean on both sides (a change under 2% counts as "
-             "none), and whether the paper's value lies inside orad's 95% bootstrap CI. With few seeds the CI "
-             "only reflects the spread of those seeds, and orad's datasets are not D4RL's, so 'outside' is "
-             "expected for clean scores; the direction is the comparison that carries over. The paper's own 95% "
+             "Verdicts: the direction of the change against clean on both sides, and whether the paper's value "
+             "lies inside orad's 95% bootstrap CI. A side's change (attacked minus clean, in points) is called up "
+             "or down only where its 95% CI excludes 0: orad's by the paired t test over its runs (each run "
+             "scored clean and attacked; over several datasets, each a stratum), the paper's by Welch's from its "
+             "rows' stds (the appendix gives no pairing, so its interval is the wider, unpaired one); so 'same "
+             "direction' and 'OPPOSITE direction' are said only where both changes are shown, and the changes "
+             "with their CIs are in summary.json (paper_change_test, orad_change_test). With few seeds orad's "
+             "bootstrap CI only reflects the spread of those seeds, and orad's datasets are not D4RL's, so "
+             "'outside' is expected for clean scores; the direction is the comparison that carries over. The "
+             "paper's own 95% "
              f"CI of its mean (Student's t over its {paper.PAPER_SEEDS} seeds, the appendix's std taken as the "
              "sample std; over several datasets, of the mean of their means, Welch-Satterthwaite degrees of "
              "freedom) is given too. Whether the two differ is read from Welch's 95% CI of the difference orad - "
@@ -318,9 +373,9 @@ def render(comparison: dict, data: Collected) -> str:
              "verdict (means)"], rows, True,
             "## Table 1: IQM over walker2d expert, medium-expert and medium-replay\n\nThe paper gives its IQMs "
             "without a spread, so the IQM verdict only places the paper's value against orad's bootstrap CI. The "
-            "test of a difference is on the means: the paper's appendix rows of the same three datasets (TD3+BC) "
-            "against orad's mean of the same runs, Welch's 95% CI from both sides' seeds, as in the sections "
-            "above. The paper's IQM and its appendix mean need not agree: they are two statistics of its runs."))
+            "tests of a difference and of the direction are on the means: the paper's appendix rows of the same "
+            "three datasets (TD3+BC) against orad's mean of the same runs, Welch's 95% CI from both sides' seeds, "
+            "as in the sections above. The paper's IQM and its appendix mean need not agree: they are two statistics of its runs."))
     if comparison["not_compared"]:
         parts += ["## Not compared", ""] + [f"- {line}" for line in comparison["not_compared"]] + [""]
     return "\n".join(parts)
