@@ -12,9 +12,10 @@ Four comparisons, each only where both sides have the same thing:
     test: the appendix's mean over those datasets against orad's mean of the same runs, Welch's CI as above.
 Each cell gets the change against clean on both sides and a plain verdict: whether the change goes the same
 way (each side's change called up or down only where its 95% CI excludes 0: orad's paired over its runs, the
-paper's from its rows' stds), and whether the paper's value lies inside orad's CI. Per-dataset and subset cells also get the paper's own
-95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the sample std; over several
-datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and, the verdict that counts,
+paper's from its rows' stds), and whether the paper's value lies inside orad's CI. Per-dataset and subset cells
+also get the paper's own 95% CI of its mean (Student's t over its 5 seeds, taking the appendix's std as the
+sample std; over several datasets, the mean of their means with Welch-Satterthwaite's degrees of freedom) and,
+the verdict that counts,
 Welch's 95% CI of the difference orad - paper from both sides' seeds: both are means of a few seeds with their
 sample spread, so this is the like-with-like test, where orad's bootstrap CI over 3 seeds is only the range of
 its seeds (its real coverage ~75%, not 95%). The paper's numbers were made at eps 0.05 with PGD 5 steps of
@@ -63,7 +64,7 @@ def paper_change_test(rows: list, attack: str, seeds: int = paper.PAPER_SEEDS) -
     """The paper's change from clean under `attack` (attacked minus clean, in points) over its appendix `rows`
     (one per dataset: the mean of their changes), with Welch's 95% CI from the rows' stds. The appendix gives no
     covariance of a seed's clean and attacked scores, so the two are taken as independent: where they go
-    together, as a policy's scores do, the interval is wider than a paired one, never narrower."""
+    together, as a policy's scores usually do, this interval is wider than the paired one would be."""
     centre = sum(r.values[attack] - r.values["clean"] for r in rows) / len(rows)
     parts = paper_parts([r.std[attack] for r in rows], seeds) + paper_parts([r.std["clean"] for r in rows], seeds)
     low, high, _ = stats.satterthwaite_interval(centre, parts)
@@ -311,7 +312,8 @@ def render(comparison: dict, data: Collected) -> str:
              "lies inside orad's 95% bootstrap CI. A side's change (attacked minus clean, in points) is called up "
              "or down only where its 95% CI excludes 0: orad's by the paired t test over its runs (each run "
              "scored clean and attacked; over several datasets, each a stratum), the paper's by Welch's from its "
-             "rows' stds (the appendix gives no pairing, so its interval is the wider, unpaired one); so 'same "
+             "rows' stds (the appendix gives no pairing, so its interval is the unpaired one, wider where a seed's clean and "
+             "attacked scores go together); so 'same "
              "direction' and 'OPPOSITE direction' are said only where both changes are shown, and the changes "
              "with their CIs are in summary.json (paper_change_test, orad_change_test). With few seeds orad's "
              "bootstrap CI only reflects the spread of those seeds, and orad's datasets are not D4RL's, so "
