@@ -436,7 +436,7 @@ def _aggregate(cells: dict, evaluation: str, datasets: list[str], reps: int) -> 
     return _AGGREGATES[key]
 
 
-NO_CHANGE = 0.02  # a relative change under 2% either way counts as none (verdicts on directions and on gains)
+NO_CHANGE = 0.02  # claims.md's "no gain" rule: the CI of the relative change lies below +2%
 
 
 def percent(change: float | None, digits: int = 0) -> str:
