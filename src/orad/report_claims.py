@@ -38,11 +38,9 @@ A claim is only checked over datasets every method involved has; rows say how ma
 
 from __future__ import annotations
 
-import numpy as np
-
 from orad import paper, stats
 from orad.report_data import (MIN_RUNS, NO_CHANGE, Collected, dataset_type, evaluation_name, percent,
-                              pooled_matrix, protocol_caption, score_matrix)
+                              per_dataset, pooled_matrix, protocol_caption, score_matrix)
 
 NULL_CLAIM = "no gain"
 
@@ -96,14 +94,6 @@ def _td3bc_methods(data: Collected) -> dict[str, str]:
     return found
 
 
-def _per_dataset(x: np.ndarray, y: np.ndarray, datasets: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(x, y) per dataset, each a run's mean over that dataset's tasks: the columns of a pooled matrix run
-    evaluation by evaluation over the same datasets (report_data.pooled_matrix), so column j is dataset
-    j % datasets."""
-    strata = np.arange(x.shape[1]) % datasets
-    return [(x[:, strata == d].mean(axis=1), y[:, strata == d].mean(axis=1)) for d in range(datasets)]
-
-
 def check(data: Collected, reps: int) -> dict:
     """{"claims": [...], "not_checked": [...]}: each claim with its comparisons (numbers and verdicts)."""
     out: dict = {"claims": [], "not_checked": []}
@@ -127,7 +117,7 @@ def check(data: Collected, reps: int) -> dict:
         if min(x.shape[0], y.shape[0]) < MIN_RUNS:  # one run per dataset: no spread, so no test and no verdict
             seeds, verdict = None, "inconclusive"
         else:
-            seeds = stats.compare_over_seeds(_per_dataset(x, y, len(datasets)), paired)
+            seeds = stats.compare_over_seeds(per_dataset(x, y, len(datasets)), paired)
             verdict = _no_gain(seeds) if sense == NULL_CLAIM else _direction(seeds.difference, sense)
 
         def within(change, interval):  # does orad's CI of the relative change hold the paper's?

@@ -416,6 +416,14 @@ def pooled_matrix(cells: dict, evaluations: list[str], datasets: list[str]) -> n
                      for i in range(runs)])
 
 
+def per_dataset(x: np.ndarray, y: np.ndarray, datasets: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(x, y) per dataset, each a run's mean over that dataset's tasks: x and y are blocks of a pooled matrix's
+    columns, evaluation by evaluation over the same `datasets` datasets (pooled_matrix), so column j is dataset
+    j % datasets. The strata that stats.compare_over_seeds tests over."""
+    strata = np.arange(x.shape[1]) % datasets
+    return [(x[:, strata == d].mean(axis=1), y[:, strata == d].mean(axis=1)) for d in range(datasets)]
+
+
 def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:
     """(seeds, datasets) scores of one method, or None when a dataset lacks this evaluation."""
     return pooled_matrix(cells, [evaluation], datasets)

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 from orad import paper, stats
 from orad.report_data import (MIN_RUNS, Collected, _aggregate, _rows_table, dataset_type, evaluation_name, percent,
-                              pooled_matrix, protocol_caption, score_matrix)
+                              per_dataset, pooled_matrix, protocol_caption, score_matrix)
 
 PAPER_TRAINING_ATTACK = {"critic": "critic", "actor": "actor"}  # the paper's example attack for each defense
 
@@ -79,7 +79,7 @@ def orad_change_test(cells: dict, evaluation: str, datasets: list[str]) -> stats
     if matrix is None or matrix.shape[0] < MIN_RUNS:
         return None
     k = len(datasets)
-    return stats.compare_over_seeds([(matrix[:, k + d], matrix[:, d]) for d in range(k)], paired=True).difference
+    return stats.compare_over_seeds(per_dataset(matrix[:, k:], matrix[:, :k], k), paired=True).difference
 
 
 def _tested_direction(cells: dict, evaluation: str, datasets: list[str], rows: list, attack: str) -> dict:
