@@ -71,8 +71,8 @@ def _summary(root, name="paper") -> dict:
 
 def test_every_table_and_figure_is_written_and_the_report_names_them(report):
     root, _, stdout = report
-    for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "lambda.md", "training_cost.md",
-                 "paper_comparison.md", "claims.md", "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
+    for name in ("table1.md", "table1.tex", "aggregate.md", "per_task.md", "improvement.md", "algorithms.md", "lambda.md",
+                 "training_cost.md", "paper_comparison.md", "claims.md", "aggregate.png", "robustness.png", "profiles.png", "training_cost.png", "learning_curves.png"):
         assert (root / "paper" / name).stat().st_size > 200, name
         assert name in stdout
     assert "\\begin{tabular}" in (root / "paper" / "table1.tex").read_text()
@@ -578,6 +578,82 @@ def test_the_difference_from_the_paper_is_welchs_and_covers_the_true_difference_
     assert np.mean(covered) == pytest.approx(0.95, abs=0.02)  # 3000 trials: the binomial sd is 0.004
 
 
+def test_each_undefended_algorithm_is_set_against_td3bc_clean_under_attack_and_by_its_drop_over_seeds(tmp_path):
+    """algorithms.md: IQL against TD3+BC on two datasets, each comparison Welch's over seeds (scipy's interval),
+    pooled over the datasets by Satterthwaite's parts (by hand here). IQL starts 4 points lower but loses ~20 fewer
+    under attack: lower clean, higher attacked and a smaller drop, all shown. A defended TD3+BC method is not an
+    algorithm of its own and stays out."""
+    from orad import report, report_algorithms
+    from orad.report_data import collect
+
+    datasets, level = ["hopper-expert", "walker2d-expert"], 1 - 0.05 / 3  # random, critic and the worst case
+
+    def score(job, attack):
+        offset = {0: -1.0, 1: 0.5, 2: 2.0}[job.seed] + 3 * (job.dataset == datasets[1])
+        clean = 90.0 + offset - (4.0 + job.seed % 2 if job.algo == "iql" else 0.0)
+        if attack == "clean":
+            return clean
+        drop = (10.0 + job.seed if job.algo == "iql" else 30.0 + 2 * job.seed) * (1.5 if attack == "critic" else 1)
+        return clean - drop
+
+    jobs = [TrainJob(a, d, "none", "", 0.0, s, 1000) for a in ("td3bc", "iql") for d in datasets for s in SEEDS]
+    jobs += [TrainJob("td3bc", datasets[0], "actor", "actor", 1.0, s, 1000) for s in SEEDS]
+    store = Store(tmp_path / "results.sqlite")
+    store.add_jobs("algorithms", jobs)
+    while (job := store.claim()) is not None:
+        for attack, eps in (("clean", 0.0), ("random", 0.05), ("critic", 0.05)):
+            value = score(job, attack)
+            store.record_eval(job.key, attack, eps, 2, value * 30, [value - 1, value + 1], 0.5)
+        store.finish(job.key, 10.0, 100.0, "nowhere", [])
+    store.close()
+    data = collect(tmp_path / "results.sqlite")
+    compared = report_algorithms.compare(data, report.per_dataset_attacks(data))
+    assert compared["against"] == "TD3+BC" and list(compared["methods"]) == ["IQL"]
+    entry = compared["methods"]["IQL"]
+    assert entry["datasets"] == datasets
+
+    def seeds(algo, dataset, value):
+        return np.array([value(j) for j in sorted((j for j in jobs if (j.algo, j.dataset, j.defense) ==
+                                                   (algo, dataset, "none")), key=lambda j: j.seed)])
+
+    measures = {"clean": lambda j: score(j, "clean"),
+                "attacked": lambda j: (score(j, "random") + score(j, "critic")) / 2,
+                "drop": lambda j: (score(j, "random") + score(j, "critic")) / 2 - score(j, "clean")}
+    for label, measure in measures.items():
+        strata = [(seeds("iql", d, measure), seeds("td3bc", d, measure)) for d in datasets]
+        for d, (x, y) in zip(datasets, strata):
+            e = entry["per_dataset"][d][label]
+            assert (e["x"], e["y"]) == (pytest.approx(x.mean()), pytest.approx(y.mean()))
+            welch = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+            assert [e["difference"]["low"], e["difference"]["high"]] == pytest.approx(list(welch))
+            assert e["shown"] == {"clean": "lower", "attacked": "higher", "drop": "higher"}[label], (d, label)
+        pooled = entry["pooled"][label]  # the mean over datasets of each side's mean, the parts' t interval
+        x_level, y_level = np.mean([x.mean() for x, _ in strata]), np.mean([y.mean() for _, y in strata])
+        parts = [np.var(v, ddof=1) / 3 / 4 for pair in strata for v in pair]
+        freedom = sum(parts) ** 2 / sum(p ** 2 / 2 for p in parts)
+        half = scipy_stats.t.ppf(0.975, freedom) * sum(parts) ** 0.5
+        d = pooled["difference"]
+        assert d["value"] == pytest.approx(x_level - y_level)
+        assert [d["low"], d["high"]] == pytest.approx([x_level - y_level - half, x_level - y_level + half])
+        if label != "drop":
+            assert pooled["relative"]["value"] == pytest.approx(x_level / y_level - 1)
+    for name, attack in (("random@0.05", "random"), ("critic@0.05", "critic")):
+        e = entry["per_dataset"][datasets[0]]["per_attack"][name]
+        x, y = (seeds(a, datasets[0], lambda j: score(j, attack)) for a in ("iql", "td3bc"))
+        welch = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(level)
+        assert e["level"] == pytest.approx(level)
+        assert [e["difference"]["low"], e["difference"]["high"]] == pytest.approx(list(welch))
+    worst = entry["pooled"]["per_attack"]["worst@0.05"]  # the critic attack is each run's worst here
+    assert worst["x"] == pytest.approx(entry["pooled"]["per_attack"]["critic@0.05"]["x"])
+
+    text = report_algorithms.render(compared, data)
+    c = entry["per_dataset"]["hopper-expert"]["drop"]
+    assert (f"| {c['x']:.2f} / {c['y']:.2f} | {c['difference']['value']:+.2f} [{c['difference']['low']:+.2f}, "
+            f"{c['difference']['high']:+.2f}] | higher |") in text
+    assert "| IQL | pooled over 2 datasets | 3 |" in text and "| IQL | walker2d-expert | worst@0.05 |" in text
+    assert "TD3+BC + actor defense" not in text
+
+
 def _welch_of_means(ours: np.ndarray, means: list[float], stds: list[float]) -> float:
     """By hand: the half-width of Welch's 95% CI of the difference of two means of k per-dataset means, orad's
     (seeds, k) scores against the paper's 5-seed means +- stds (Welch-Satterthwaite's degrees of freedom)."""
@@ -764,6 +840,45 @@ def test_a_cell_with_runs_still_to_finish_is_left_out_whole_and_named(tmp_path):
     for name in ("table1.md", "claims.md", "paper_comparison.md", "per_task.md"):
         assert "Left out until all their runs are done: TD3+BC on walker2d-expert (1 of 3 runs done)." in (
             tmp_path / "out" / name).read_text(), name
+
+
+def test_table1_leaves_out_a_method_still_filling_instead_of_shrinking_to_its_datasets(tmp_path):
+    """A sweep filling IQL: TD3+BC is done on two datasets, IQL on hopper-expert only (walker2d-expert pending).
+    Table 1 stays over both datasets with TD3+BC and names IQL as left out; once no run is left to finish, Table 1
+    is over the datasets every method has (the finished store's rule, as CQL on one dataset in the fixture)."""
+    from orad import report
+
+    datasets = ["hopper-expert", "walker2d-expert"]
+    jobs = [TrainJob(a, d, "none", "", 0.0, s, 1000) for a in ("td3bc", "iql") for d in datasets for s in SEEDS]
+    store = Store(tmp_path / "filling.sqlite")
+    store.add_jobs("filling", jobs)
+    by_key = {j.key: j for j in jobs}
+
+    def finish(job):
+        for attack, eps in (("clean", 0.0), ("critic", 0.05)):
+            score = _score(by_key[job.key], attack, eps)
+            store.record_eval(job.key, attack, eps, 2, score * 30, [score - 1, score + 1], 0.5)
+        store.finish(job.key, 1.0, 300.0, "nowhere", None)
+
+    waiting = []
+    while (job := store.claim()) is not None:
+        if (by_key[job.key].algo, by_key[job.key].dataset) == ("iql", "walker2d-expert"):
+            waiting.append(job)  # claimed, not finished yet
+            continue
+        finish(job)
+    report.write_report(tmp_path / "filling.sqlite", tmp_path / "out", reps=200)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["table1"]["datasets"] == datasets and list(summary["table1"]["methods"]) == ["TD3+BC"]
+    assert summary["table1"]["still_filling"] == ["IQL"]
+    assert "Left out of this table while the store still has runs of it to finish" in (
+        tmp_path / "out" / "table1.md").read_text()
+    assert summary["per_task"]["IQL"].keys() == {"hopper-expert"}  # its finished cell is still reported
+    for job in waiting:
+        finish(job)
+    store.close()
+    report.write_report(tmp_path / "filling.sqlite", tmp_path / "done", reps=200)
+    summary = json.loads((tmp_path / "done" / "summary.json").read_text())
+    assert set(summary["table1"]["methods"]) == {"TD3+BC", "IQL"} and summary["table1"]["still_filling"] == []
 
 
 def test_unequal_seeds_between_datasets_are_named_in_the_caption(tmp_path):

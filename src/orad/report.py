@@ -10,7 +10,8 @@ to the fewest (a (seeds, datasets) matrix), and the caption names those methods.
 
 Which datasets are aggregated: the paper compares the three algorithms on walker2d only (Table 1) and TD3+BC's
 defenses on all nine datasets (its Figure 2). So Table 1 aggregates every method over the datasets that all
-methods share, and the aggregate figure compares the methods that cover every dataset of the store, per
+methods share (leaving out, and naming, a method the store still has runs of to finish: it would shrink the table
+to the datasets done so far), and the aggregate figure compares the methods that cover every dataset of the store, per
 dataset type (expert, medium-replay, ...) and overall. Table 1 and the aggregate figure show one radius, the
 "table eps" (the paper's 0.05 when the store has it, else the smallest); the robustness curves show them all.
 
@@ -22,7 +23,8 @@ one lambda fixed in advance (a preset with one weight and a sensitivity panel be
 choose the weight of the tables). lambda.md shows every lambda the store holds, whatever the selection.
 
 Written:
-    table1.md / table1.tex   IQM [95% CI] per method under clean and each attack (% change against clean)
+    table1.md / table1.tex   IQM [95% CI] per method under clean and each attack (% change against clean); a
+                             method with runs still to finish is left out and named
     aggregate.md / .png      IQM, mean and median with CIs per dataset type and overall
     per_task.md              mean +- std over seeds per dataset and method
     robustness.png           IQM against eps per attack (eps 0 = clean), with CI bands
@@ -31,6 +33,9 @@ Written:
                              per dataset, the IQM difference defended - undefended with its 95% CI; per dataset
                              and attack, the effect over seeds (Bonferroni-corrected over the attacks) against
                              the paper's appendix
+    algorithms.md            each undefended algorithm (IQL, CQL, BCQ) against undefended TD3+BC per dataset and
+                             pooled: clean, under the paper's attacks, the drop under attack, and each attack, with
+                             Welch's CI over seeds (report_algorithms.py)
     training_cost.md / .png  training wall-clock and updates/s per method (hours per 500k steps, the
                              paper's unit)
     learning_curves.png      clean score against training step (when the sweep recorded curves)
@@ -53,13 +58,13 @@ from orad import fileio, paper, stats
 from orad.errors import ConfigError
 from orad.report_data import (  # noqa: F401 (also re-exported: orad.report is where users look)
     MIN_RUNS, PAPER_EPS, TITLES, WORST, Collected, _aggregate, _profile_matrices, _rows_table, collect,
-    dataset_type, evaluation_name, method_name, pooled_matrix, protocol_caption, score_matrix)
+    dataset_type, evaluation_name, method_name, pooled_matrix, protocol_caption, score_matrix, shown)
 
 
 # Every file a report can write. A figure with nothing to show is not written, so these are removed first: a
 # folder never mixes a new report with a figure left from an older one.
 REPORT_FILES = ("summary.json", "paper_comparison.md", "claims.md", "table1.md", "table1.tex", "aggregate.md",
-                "per_task.md", "improvement.md", "lambda.md", "training_cost.md", "aggregate.png", "robustness.png",
+                "per_task.md", "improvement.md", "algorithms.md", "lambda.md", "training_cost.md", "aggregate.png", "robustness.png",
                 "profiles.png", "training_cost.png", "learning_curves.png")
 
 
@@ -73,7 +78,10 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     methods = list(data.cells)
-    shared = [d for d in data.datasets if all(d in data.cells[m] for m in methods)]
+    # Table 1 leaves out a method a sweep is still filling (it would shrink to the datasets done so far), unless
+    # every method is still filling
+    in_table1 = [m for m in methods if m not in data.filling] or methods
+    shared = [d for d in data.datasets if all(d in data.cells[m] for m in in_table1)]
     full = [m for m in methods if all(d in data.cells[m] for d in data.datasets)]
     groups = {t: [d for d in data.datasets if dataset_type(d) == t]
               for t in dict.fromkeys(dataset_type(d) for d in data.datasets)}
@@ -85,12 +93,12 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
         "lambda_selection": select, "datasets": data.datasets, "table_eps": data.table_eps,
         "evaluations": [n for n, _, _ in data.evaluations],
         "lambda": {m: {d: c.lam for d, c in data.cells[m].items()} for m in methods},
-        "table1": {"datasets": shared, "methods": {}},
+        "table1": {"datasets": shared, "methods": {}, "still_filling": [m for m in methods if m not in in_table1]},
         "aggregate": {"methods": full, "groups": {}},
         "robustness": {}, "per_task": {}, "improvement": {}, "training_cost": {},
     }
     if shared:
-        for m in methods:
+        for m in in_table1:
             summary["table1"]["methods"][m] = {
                 e: a for e in data.table_evaluations if (a := _aggregate(data.cells[m], e, shared, reps))}
     for group, datasets in groups.items():
@@ -127,6 +135,9 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     from orad import report_lambda
 
     summary["lambda_sensitivity"] = report_lambda.compare(data)
+    from orad import report_algorithms
+
+    summary["algorithms"] = report_algorithms.compare(data, summary["improvement_attacks"])
 
     for name in REPORT_FILES:  # only now: a store that cannot be reported leaves the older report whole
         (out / name).unlink(missing_ok=True)
@@ -139,6 +150,7 @@ def write_report(store_path: str | Path, out: str | Path, select: str = "paper",
     (out / "per_task.md").write_text(_per_task(summary, data))
     (out / "improvement.md").write_text(_improvement_table(summary))
     (out / "lambda.md").write_text(report_lambda.render(summary["lambda_sensitivity"], data))
+    (out / "algorithms.md").write_text(report_algorithms.render(summary["algorithms"], data))
     (out / "training_cost.md").write_text(_cost_table(summary))
     from orad import report_figures
 
@@ -228,10 +240,10 @@ def _per_dataset_effects(data: Collected, m: str, base: str, datasets: list[str]
                 continue
             c = stats.compare_iqm(x, y, paired=False, reps=reps)
             entry[label] = {"x": c.x, "y": c.y, "difference": c.difference.as_dict(), "runs": [len(x), len(y)],
-                            "shown": _shown(c.difference, min(len(x), len(y)))}
+                            "shown": shown(c.difference, min(len(x), len(y)))}
             if min(len(x), len(y)) >= MIN_RUNS:
                 seeds = stats.welch_difference(x.mean(axis=1), y.mean(axis=1))
-                entry[label] |= {"seeds_difference": seeds.as_dict(), "shown_over_seeds": _shown(seeds, len(x))}
+                entry[label] |= {"seeds_difference": seeds.as_dict(), "shown_over_seeds": shown(seeds, len(x))}
         if per_attack := _per_attack_effects(data, m, base, dataset, attacks, appendix):
             entry["per_attack"] = per_attack
         effects[dataset] = entry
@@ -263,7 +275,7 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
         x, y = x[:, 0], y[:, 0]
         corrected = stats.welch_difference(x, y, level)
         entry = {"x": float(x.mean()), "y": float(y.mean()), "difference": stats.welch_difference(x, y).as_dict(),
-                 "corrected": corrected.as_dict(), "level": level, "shown": _shown(corrected, len(x))}
+                 "corrected": corrected.as_dict(), "level": level, "shown": shown(corrected, len(x))}
         attack, eps = next((a, e) for n, a, e in data.evaluations if n == name)
         if all(paper_rows) and attack in paper.PAPER_ATTACKS and abs(eps - paper.PAPER_EPS) < 1e-12:
             defended, undefended = paper_rows
@@ -280,13 +292,6 @@ def _per_attack_effects(data: Collected, m: str, base: str, dataset: str, attack
                               else "no difference shown"}
         out[name] = entry
     return out
-
-
-def _shown(difference: stats.Estimate, runs: int) -> str:
-    """What the CI of a difference shows: a sign only where it excludes 0 (and there are runs to resample)."""
-    if runs < MIN_RUNS:
-        return "one run: no CI"
-    return "higher" if difference.low > 0 else "lower" if difference.high < 0 else "no difference shown"
 
 
 def _interval(a: dict | None, metric: str = "iqm", clean: dict | None = None) -> str:
@@ -311,6 +316,9 @@ def _table1(summary: dict, data: Collected, markdown: bool) -> str:
                f"{len(shared)} dataset(s) every method has ({', '.join(shared)}) x seeds, 95% stratified-bootstrap "
                f"CI, change against clean; eps {summary['table_eps']}; worst@eps: per run the lowest score over "
                f"the attacks at that eps. {summary['protocol_caption']}")
+    if filling := summary["table1"]["still_filling"]:
+        caption += (f" Left out of this table while the store still has runs of it to finish (it would shrink the "
+                    f"table to the datasets done so far; its finished cells are in per_task.md): {', '.join(filling)}.")
     return _rows_table(["method"] + names, rows, markdown, caption)
 
 

@@ -85,6 +85,7 @@ class Collected:
     methods: dict = field(default_factory=dict)  # {method: {"algo", "defense", "training_attack"}}
     protocol: dict = field(default_factory=dict)  # how the numbers were made (see `_protocol`)
     lambdas: dict = field(default_factory=dict)  # {method: {dataset: {lambda: Cell}}}: every finished lambda
+    filling: list = field(default_factory=list)  # the methods of `cells` with runs still to finish in the store
 
     @property
     def attacks(self) -> list[str]:
@@ -241,8 +242,9 @@ def collect(store_path: str | Path, select: str = "paper", lam: float | None = N
         protocol["builds_per_dataset"] = builds
     lambdas = {m: {d: dict(sorted(lams.items())) for d, lams in sorted(by_lam[m].items())}
                for m in [*methods, *sorted(set(by_lam) - set(methods))]}
+    filling = [m for m in methods if any(cell[0] == m for cell in unfinished)]
     return Collected({m: cells[m] for m in methods}, ordered, datasets, select, {m: meta[m] for m in methods},
-                     protocol, lambdas)
+                     protocol, lambdas, filling)
 
 
 def _unequal_seeds(cells: dict, methods: list[str]) -> list[str]:
@@ -422,6 +424,13 @@ def per_dataset(x: np.ndarray, y: np.ndarray, datasets: int) -> list[tuple[np.nd
     j % datasets. The strata that stats.compare_over_seeds tests over."""
     strata = np.arange(x.shape[1]) % datasets
     return [(x[:, strata == d].mean(axis=1), y[:, strata == d].mean(axis=1)) for d in range(datasets)]
+
+
+def shown(difference: stats.Estimate, runs: int) -> str:
+    """What the CI of a difference shows: a sign only where it excludes 0 (and there are runs to resample)."""
+    if runs < MIN_RUNS:
+        return "one run: no CI"
+    return "higher" if difference.low > 0 else "lower" if difference.high < 0 else "no difference shown"
 
 
 def score_matrix(cells: dict, evaluation: str, datasets: list[str]) -> np.ndarray | None:

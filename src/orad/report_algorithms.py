@@ -1,0 +1,169 @@
+"""`algorithms.md`: each undefended algorithm against undefended TD3+BC, clean and under the paper's attacks, with
+the seeds as the independent units.
+
+improvement.md sets each defense against its own algorithm; nothing there says whether another algorithm (IQL,
+CQL, BCQ) is more or less robust than TD3+BC under the same attacks, a result the paper does not report. Here, per
+dataset both algorithms have and pooled over all of them:
+  clean      mean(other) - mean(TD3+BC) over seeds, Welch's 95% CI;
+  attacked   the same on the paper's four attacks at the table eps pooled (a seed's score: its mean over them);
+  drop       how much each algorithm loses under attack, (a seed's attacked score - its clean score), and
+             drop(other) - drop(TD3+BC) with Welch's 95% CI: the robustness proper, apart from the clean level;
+  per attack each attack and the worst case at the table eps on its own, with the CI corrected for the k
+             contrasts a reading of one row looks at (Bonferroni, 1 - 0.05 / k each).
+Pooled over datasets, each side's level is the mean over datasets of its seeds' means, and the CI is
+stats.compare_over_seeds' (Welch's per dataset, Satterthwaite's degrees of freedom), with the relative change
+other / TD3+BC - 1 and Fieller's CI beside the difference. 'higher' / 'lower' only where the CI excludes 0. Each
+side is its algorithm's own protocol (steps, hyperparameters); the caption says which.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from orad import stats
+from orad.report_data import (MIN_RUNS, TITLES, WORST, Collected, evaluation_name, per_dataset, pooled_matrix,
+                              protocol_caption, shown)
+
+
+def _baseline(data: Collected) -> str | None:
+    """The undefended method every other undefended one is set against: TD3+BC's (the paper's algorithm), else the
+    first undefended method of the report's order."""
+    undefended = [m for m in data.cells if data.methods[m]["defense"] == "none"]
+    return next((m for m in undefended if m == TITLES["td3bc"]), undefended[0] if undefended else None)
+
+
+def _entry(groups: list[tuple[np.ndarray, np.ndarray]], level: float = 0.95) -> dict:
+    """x against y over seeds (one (x, y) per dataset, a score per run): levels, difference, relative change."""
+    c = stats.compare_over_seeds(groups, paired=False, level=level)
+    runs = min(min(len(x), len(y)) for x, y in groups)
+    return {"x": c.x, "y": c.y, "difference": c.difference.as_dict(), "shown": shown(c.difference, runs),
+            "relative": c.relative.as_dict() if c.relative else None, "runs": runs}
+
+
+def _strata(data: Collected, m: str, names: list[str], datasets: list[str]) -> list | None:
+    """Per dataset, (m's runs, the baseline's runs), each run's mean over `names`; None without runs enough."""
+    x = pooled_matrix(data.cells[m], names, datasets)
+    y = pooled_matrix(data.cells[_baseline(data)], names, datasets)
+    if x is None or y is None or min(len(x), len(y)) < MIN_RUNS:
+        return None
+    return per_dataset(x, y, len(datasets))
+
+
+def _drops(data: Collected, m: str, attacks: list[str], datasets: list[str]) -> list | None:
+    """Per dataset, each side's (attacked - clean) per run: a run's mean over `attacks` minus its clean score."""
+    def drops(method):
+        matrix = pooled_matrix(data.cells[method], ["clean", *attacks], datasets)
+        if matrix is None or len(matrix) < MIN_RUNS:
+            return None
+        k = len(datasets)  # columns evaluation by evaluation: clean is the first k
+        clean = matrix[:, :k]
+        attacked = matrix[:, k:].reshape(len(matrix), len(attacks), k).mean(axis=1)
+        return attacked - clean
+
+    x, y = drops(m), drops(_baseline(data))
+    if x is None or y is None:
+        return None
+    return [(x[:, d], y[:, d]) for d in range(len(datasets))]
+
+
+def _compare(data: Collected, m: str, attacks: list[str], datasets: list[str]) -> dict:
+    """Every comparison of the module docstring for method m against the baseline over `datasets` (one dataset:
+    Welch's test; several: pooled)."""
+    entry: dict = {}
+    for label, names in (("clean", ["clean"]), ("attacked", attacks)):
+        if names and (groups := _strata(data, m, names, datasets)):
+            entry[label] = _entry(groups)
+    if attacks and (groups := _drops(data, m, attacks, datasets)):
+        entry["drop"] = _entry(groups)
+    singles = [*attacks, *([evaluation_name(WORST, data.table_eps)] if len(attacks) > 1 else [])]
+    level = 1 - 0.05 / len(singles) if singles else None
+    per_attack = {name: _entry(groups, level) | {"level": level}
+                  for name in singles if (groups := _strata(data, m, [name], datasets))}
+    if per_attack:
+        entry["per_attack"] = per_attack
+    return entry
+
+
+def compare(data: Collected, attacks: list[str]) -> dict:
+    """{"against": the baseline, "attacks": the pooled ones, "methods": {method: {"datasets", "per_dataset",
+    "pooled"}}} for every other undefended method on the datasets it shares with the baseline; `attacks`: the
+    evaluations pooled as "under attack" (report.per_dataset_attacks: the paper's four at the table eps)."""
+    base = _baseline(data)
+    out: dict = {"against": base, "attacks": attacks, "methods": {}}
+    if base is None:
+        return out
+    for m in data.cells:
+        if m == base or data.methods[m]["defense"] != "none":
+            continue
+        datasets = [d for d in data.datasets if d in data.cells[m] and d in data.cells[base]]
+        if not datasets:
+            continue
+        out["methods"][m] = {"datasets": datasets,
+                             "per_dataset": {d: _compare(data, m, attacks, [d]) for d in datasets},
+                             "pooled": _compare(data, m, attacks, datasets) if len(datasets) > 1 else {}}
+    return out
+
+
+def _interval(e: dict) -> str:
+    return f"{e['value']:+.2f} [{e['low']:+.2f}, {e['high']:+.2f}]"
+
+
+def _relative(e: dict) -> str:
+    r = e.get("relative")
+    return f"{100 * r['value']:+.1f}% [{100 * r['low']:+.1f}, {100 * r['high']:+.1f}]" if r else "-"
+
+
+def render(compared: dict, data: Collected) -> str:
+    base, methods = compared["against"], compared["methods"]
+    caption = protocol_caption(data.protocol)
+    if not methods:
+        return ("No undefended algorithm besides " + (base or "none") + " shares a dataset with it: nothing to "
+                "compare. " + caption + "\n")
+    attacks = ", ".join(compared["attacks"]) or "none"
+    lines = [f"Each undefended algorithm against undefended {base}, over seeds (the seeds the independent units). "
+             f"clean and attacked ({attacks} pooled: a seed's score is its mean over them): mean(algorithm) - "
+             f"mean({base}) with Welch's 95% CI. drop: per seed its attacked score minus its clean score, and the "
+             f"algorithm's drop minus {base}'s with Welch's 95% CI; above 0 the algorithm loses less under attack. "
+             "Pooled over several datasets: each side's level is the mean over datasets of its seeds' means, the "
+             "CI Satterthwaite's over the datasets' Welch parts, and the relative change with Fieller's 95% CI. "
+             "'higher' / 'lower' only where the CI excludes 0. " + caption, ""]
+    header = ("| algorithm | dataset | runs | clean: algorithm / " + base + " | difference [95% CI] | shown | "
+              "attacked: algorithm / " + base + " | difference [95% CI] | shown | drop: algorithm / " + base +
+              " | difference [95% CI] | shown |")
+    rows = []
+    for m, entry in methods.items():
+        scopes = [(d, entry["per_dataset"][d]) for d in entry["datasets"]]
+        if entry["pooled"]:
+            scopes.append((f"pooled over {len(entry['datasets'])} datasets", entry["pooled"]))
+        for scope, e in scopes:
+            cells = []
+            for label in ("clean", "attacked", "drop"):
+                c = e.get(label)
+                cells += ([f"{c['x']:.2f} / {c['y']:.2f}", _interval(c["difference"]), c["shown"]] if c
+                          else ["-"] * 3)
+            runs = next((e[k]["runs"] for k in ("clean", "attacked") if k in e), "-")
+            rows.append(f"| {m} | {scope} | {runs} | " + " | ".join(cells) + " |")
+    lines += ["## Clean, under attack, and the drop", "", header, "|---|---|---:|" + "---|" * 9, *rows]
+    pooled = [(m, e["pooled"]) for m, e in methods.items() if e["pooled"]]
+    if pooled:
+        lines += ["", "## Pooled: the relative change, algorithm / " + base + " - 1 [Fieller 95% CI]", "",
+                  "| algorithm | datasets | clean | attacked |", "|---|---|---|---|"]
+        lines += [f"| {m} | {', '.join(methods[m]['datasets'])} | " + " | ".join(
+            _relative(e[k]) if k in e else "-" for k in ("clean", "attacked")) + " |" for m, e in pooled]
+    per_attack = [(m, scope, name, c) for m, entry in methods.items()
+                  for scope, e in [*[(d, entry["per_dataset"][d]) for d in entry["datasets"]],
+                                   *([(f"pooled over {len(entry['datasets'])} datasets", entry["pooled"])]
+                                     if entry["pooled"] else [])]
+                  for name, c in e.get("per_attack", {}).items()]
+    if per_attack:
+        level = per_attack[0][3]["level"]
+        k = round(0.05 / (1 - level))
+        lines += ["", "## Per attack", "",
+                  f"Each attack and the worst case at eps {data.table_eps} on its own: mean(algorithm) - mean({base}) "
+                  f"over seeds, with the CI corrected for the {k} contrasts of a row (Bonferroni: "
+                  f"{100 * level:.4g}% each); 'higher' / 'lower' only where it excludes 0.", "",
+                  f"| algorithm | dataset | attack | algorithm / {base} | difference [corrected {100 * level:.4g}% CI] "
+                  "| shown (corrected) |", "|---|---|---|---|---|---|"]
+        lines += [f"| {m} | {scope} | {name} | {c['x']:.2f} / {c['y']:.2f} | {_interval(c['difference'])} | "
+                  f"{c['shown']} |" for m, scope, name, c in per_attack]
+    return "\n".join(lines) + "\n"
