@@ -588,26 +588,27 @@ def test_each_undefended_algorithm_is_set_against_td3bc_clean_under_attack_and_b
 
     datasets, level = ["hopper-expert", "walker2d-expert"], 1 - 0.05 / 3  # random, critic and the worst case
 
-    def score(job, attack):
+    def score(job, attack, eps=0.05):
         offset = {0: -1.0, 1: 0.5, 2: 2.0}[job.seed] + 3 * (job.dataset == datasets[1])
         clean = 90.0 + offset - (4.0 + job.seed % 2 if job.algo == "iql" else 0.0)
         if attack == "clean":
             return clean
         drop = (10.0 + job.seed if job.algo == "iql" else 30.0 + 2 * job.seed) * (1.5 if attack == "critic" else 1)
-        return clean - drop
+        return clean - drop * eps / 0.05
 
     jobs = [TrainJob(a, d, "none", "", 0.0, s, 1000) for a in ("td3bc", "iql") for d in datasets for s in SEEDS]
     jobs += [TrainJob("td3bc", datasets[0], "actor", "actor", 1.0, s, 1000) for s in SEEDS]
     store = Store(tmp_path / "results.sqlite")
     store.add_jobs("algorithms", jobs)
     while (job := store.claim()) is not None:
-        for attack, eps in (("clean", 0.0), ("random", 0.05), ("critic", 0.05)):
-            value = score(job, attack)
+        for attack, eps in (("clean", 0.0), ("random", 0.05), ("critic", 0.05), ("random", 0.1), ("critic", 0.1)):
+            value = score(job, attack, eps)
             store.record_eval(job.key, attack, eps, 2, value * 30, [value - 1, value + 1], 0.5)
         store.finish(job.key, 10.0, 100.0, "nowhere", [])
     store.close()
     data = collect(tmp_path / "results.sqlite")
     compared = report_algorithms.compare(data, report.per_dataset_attacks(data))
+    assert compared["attacks"] == ["random@0.05", "critic@0.05"]  # pooled: the table eps alone
     assert compared["against"] == "TD3+BC" and list(compared["methods"]) == ["IQL"]
     entry = compared["methods"]["IQL"]
     assert entry["datasets"] == datasets
@@ -637,9 +638,12 @@ def test_each_undefended_algorithm_is_set_against_td3bc_clean_under_attack_and_b
         assert [d["low"], d["high"]] == pytest.approx([x_level - y_level - half, x_level - y_level + half])
         if label != "drop":
             assert pooled["relative"]["value"] == pytest.approx(x_level / y_level - 1)
-    for name, attack in (("random@0.05", "random"), ("critic@0.05", "critic")):
+    assert set(entry["per_dataset"][datasets[0]]["per_attack"]) == {  # every eps, each with its worst case
+        f"{a}@{eps}" for a in ("random", "critic", "worst") for eps in (0.05, 0.1)}
+    for name, attack, eps in (("random@0.05", "random", 0.05), ("critic@0.05", "critic", 0.05),
+                              ("critic@0.1", "critic", 0.1)):
         e = entry["per_dataset"][datasets[0]]["per_attack"][name]
-        x, y = (seeds(a, datasets[0], lambda j: score(j, attack)) for a in ("iql", "td3bc"))
+        x, y = (seeds(a, datasets[0], lambda j: score(j, attack, eps)) for a in ("iql", "td3bc"))
         welch = scipy_stats.ttest_ind(x, y, equal_var=False).confidence_interval(level)
         assert e["level"] == pytest.approx(level)
         assert [e["difference"]["low"], e["difference"]["high"]] == pytest.approx(list(welch))
@@ -650,7 +654,7 @@ def test_each_undefended_algorithm_is_set_against_td3bc_clean_under_attack_and_b
     c = entry["per_dataset"]["hopper-expert"]["drop"]
     assert (f"| {c['x']:.2f} / {c['y']:.2f} | {c['difference']['value']:+.2f} [{c['difference']['low']:+.2f}, "
             f"{c['difference']['high']:+.2f}] | higher |") in text
-    assert "| IQL | pooled over 2 datasets | 3 |" in text and "| IQL | walker2d-expert | worst@0.05 |" in text
+    assert "| IQL | pooled over 2 datasets | 3 |" in text and "| IQL | walker2d-expert | worst@0.1 |" in text
     assert "TD3+BC + actor defense" not in text
 
 

@@ -8,8 +8,8 @@ dataset both algorithms have and pooled over all of them:
   attacked   the same on the paper's four attacks at the table eps pooled (a seed's score: its mean over them);
   drop       how much each algorithm loses under attack, (a seed's attacked score - its clean score), and
              drop(other) - drop(TD3+BC) with Welch's 95% CI: the robustness proper, apart from the clean level;
-  per attack each attack and the worst case at the table eps on its own, with the CI corrected for the k
-             contrasts a reading of one row looks at (Bonferroni, 1 - 0.05 / k each).
+  per attack each of the paper's attacks and the worst case on its own, at every eps of the store, with the CI
+             corrected for the k contrasts at that eps (Bonferroni, 1 - 0.05 / k each).
 Pooled over datasets, each side's level is the mean over datasets of its seeds' means, and the CI is
 stats.compare_over_seeds' (Welch's per dataset, Satterthwaite's degrees of freedom), with the relative change
 other / TD3+BC - 1 and Fieller's CI beside the difference. 'higher' / 'lower' only where the CI excludes 0. Each
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from orad import stats
+from orad import paper, stats
 from orad.report_data import (MIN_RUNS, TITLES, WORST, Collected, evaluation_name, per_dataset, pooled_matrix,
                               protocol_caption, shown)
 
@@ -75,13 +75,26 @@ def _compare(data: Collected, m: str, attacks: list[str], datasets: list[str]) -
             entry[label] = _entry(groups)
     if attacks and (groups := _drops(data, m, attacks, datasets)):
         entry["drop"] = _entry(groups)
-    singles = [*attacks, *([evaluation_name(WORST, data.table_eps)] if len(attacks) > 1 else [])]
-    level = 1 - 0.05 / len(singles) if singles else None
-    per_attack = {name: _entry(groups, level) | {"level": level}
-                  for name in singles if (groups := _strata(data, m, [name], datasets))}
+    per_attack = {name: _entry(groups, level) | {"level": level} for name, level in _singles(data)
+                  if (groups := _strata(data, m, [name], datasets))}
     if per_attack:
         entry["per_attack"] = per_attack
     return entry
+
+
+def _singles(data: Collected) -> list[tuple[str, float]]:
+    """(evaluation, confidence level) of each attack compared on its own: at every eps of the store the paper's
+    four attacks (every attack there, where it has none of them) and the worst case, each CI corrected for the
+    contrasts at its eps (Bonferroni: a reading of one radius looks at all of them)."""
+    out = []
+    for eps in sorted({e for _, a, e in data.evaluations if a != "clean"}):
+        here = [(n, a) for n, a, e in data.evaluations if a not in ("clean", WORST) and abs(e - eps) < 1e-12]
+        group = [n for n, a in here if a in paper.PAPER_ATTACKS] or [n for n, _ in here]
+        worst = evaluation_name(WORST, eps)
+        if len(group) > 1 and any(n == worst for n, _, _ in data.evaluations):
+            group.append(worst)
+        out += [(n, 1 - 0.05 / len(group)) for n in group]
+    return out
 
 
 def compare(data: Collected, attacks: list[str]) -> dict:
@@ -156,14 +169,12 @@ def render(compared: dict, data: Collected) -> str:
                                      if entry["pooled"] else [])]
                   for name, c in e.get("per_attack", {}).items()]
     if per_attack:
-        level = per_attack[0][3]["level"]
-        k = round(0.05 / (1 - level))
-        lines += ["", "## Per attack", "",
-                  f"Each attack and the worst case at eps {data.table_eps} on its own: mean(algorithm) - mean({base}) "
-                  f"over seeds, with the CI corrected for the {k} contrasts of a row (Bonferroni: "
-                  f"{100 * level:.4g}% each); 'higher' / 'lower' only where it excludes 0.", "",
-                  f"| algorithm | dataset | attack | algorithm / {base} | difference [corrected {100 * level:.4g}% CI] "
-                  "| shown (corrected) |", "|---|---|---|---|---|---|"]
+        lines += ["", "## Per attack, at every eps", "",
+                  f"Each of the paper's attacks and the worst case on its own, at each eps: mean(algorithm) - "
+                  f"mean({base}) over seeds, with the CI corrected for the k contrasts at that eps (Bonferroni: "
+                  "each at 1 - 0.05 / k, the level column); 'higher' / 'lower' only where it excludes 0.", "",
+                  f"| algorithm | dataset | attack | algorithm / {base} | difference [corrected CI] | level | "
+                  "shown (corrected) |", "|---|---|---|---|---|---|---|"]
         lines += [f"| {m} | {scope} | {name} | {c['x']:.2f} / {c['y']:.2f} | {_interval(c['difference'])} | "
-                  f"{c['shown']} |" for m, scope, name, c in per_attack]
+                  f"{100 * c['level']:.4g}% | {c['shown']} |" for m, scope, name, c in per_attack]
     return "\n".join(lines) + "\n"
