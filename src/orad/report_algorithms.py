@@ -40,16 +40,16 @@ def _entry(groups: list[tuple[np.ndarray, np.ndarray]], level: float = 0.95) -> 
             "relative": c.relative.as_dict() if c.relative else None, "runs": runs}
 
 
-def _strata(data: Collected, m: str, names: list[str], datasets: list[str]) -> list | None:
-    """Per dataset, (m's runs, the baseline's runs), each run's mean over `names`; None without runs enough."""
+def _strata(data: Collected, m: str, base: str, names: list[str], datasets: list[str]) -> list | None:
+    """Per dataset, (m's runs, base's runs), each run's mean over `names`; None without runs enough."""
     x = pooled_matrix(data.cells[m], names, datasets)
-    y = pooled_matrix(data.cells[_baseline(data)], names, datasets)
+    y = pooled_matrix(data.cells[base], names, datasets)
     if x is None or y is None or min(len(x), len(y)) < MIN_RUNS:
         return None
     return per_dataset(x, y, len(datasets))
 
 
-def _drops(data: Collected, m: str, attacks: list[str], datasets: list[str]) -> list | None:
+def _drops(data: Collected, m: str, base: str, attacks: list[str], datasets: list[str]) -> list | None:
     """Per dataset, each side's (attacked - clean) per run: a run's mean over `attacks` minus its clean score."""
     def drops(method):
         matrix = pooled_matrix(data.cells[method], ["clean", *attacks], datasets)
@@ -60,23 +60,23 @@ def _drops(data: Collected, m: str, attacks: list[str], datasets: list[str]) -> 
         attacked = matrix[:, k:].reshape(len(matrix), len(attacks), k).mean(axis=1)
         return attacked - clean
 
-    x, y = drops(m), drops(_baseline(data))
+    x, y = drops(m), drops(base)
     if x is None or y is None:
         return None
     return [(x[:, d], y[:, d]) for d in range(len(datasets))]
 
 
-def _compare(data: Collected, m: str, attacks: list[str], datasets: list[str]) -> dict:
-    """Every comparison of the module docstring for method m against the baseline over `datasets` (one dataset:
+def _compare(data: Collected, m: str, base: str, attacks: list[str], datasets: list[str]) -> dict:
+    """Every comparison of the module docstring for method m against `base` over `datasets` (one dataset:
     Welch's test; several: pooled)."""
     entry: dict = {}
     for label, names in (("clean", ["clean"]), ("attacked", attacks)):
-        if names and (groups := _strata(data, m, names, datasets)):
+        if names and (groups := _strata(data, m, base, names, datasets)):
             entry[label] = _entry(groups)
-    if attacks and (groups := _drops(data, m, attacks, datasets)):
+    if attacks and (groups := _drops(data, m, base, attacks, datasets)):
         entry["drop"] = _entry(groups)
     per_attack = {name: _entry(groups, level) | {"level": level} for name, level in _singles(data)
-                  if (groups := _strata(data, m, [name], datasets))}
+                  if (groups := _strata(data, m, base, [name], datasets))}
     if per_attack:
         entry["per_attack"] = per_attack
     return entry
@@ -112,8 +112,8 @@ def compare(data: Collected, attacks: list[str]) -> dict:
         if not datasets:
             continue
         out["methods"][m] = {"datasets": datasets,
-                             "per_dataset": {d: _compare(data, m, attacks, [d]) for d in datasets},
-                             "pooled": _compare(data, m, attacks, datasets) if len(datasets) > 1 else {}}
+                             "per_dataset": {d: _compare(data, m, base, attacks, [d]) for d in datasets},
+                             "pooled": _compare(data, m, base, attacks, datasets) if len(datasets) > 1 else {}}
     return out
 
 
@@ -124,6 +124,14 @@ def _interval(e: dict) -> str:
 def _relative(e: dict) -> str:
     r = e.get("relative")
     return f"{100 * r['value']:+.1f}% [{100 * r['low']:+.1f}, {100 * r['high']:+.1f}]" if r else "-"
+
+
+def _scopes(entry: dict) -> list[tuple[str, dict]]:
+    """(row label, comparisons) of one algorithm: each dataset, then the pooled row where there are several."""
+    scopes = [(d, entry["per_dataset"][d]) for d in entry["datasets"]]
+    if entry["pooled"]:
+        scopes.append((f"pooled over {len(entry['datasets'])} datasets", entry["pooled"]))
+    return scopes
 
 
 def render(compared: dict, data: Collected) -> str:
@@ -145,10 +153,7 @@ def render(compared: dict, data: Collected) -> str:
               " | difference [95% CI] | shown |")
     rows = []
     for m, entry in methods.items():
-        scopes = [(d, entry["per_dataset"][d]) for d in entry["datasets"]]
-        if entry["pooled"]:
-            scopes.append((f"pooled over {len(entry['datasets'])} datasets", entry["pooled"]))
-        for scope, e in scopes:
+        for scope, e in _scopes(entry):
             cells = []
             for label in ("clean", "attacked", "drop"):
                 c = e.get(label)
@@ -163,10 +168,7 @@ def render(compared: dict, data: Collected) -> str:
                   "| algorithm | datasets | clean | attacked |", "|---|---|---|---|"]
         lines += [f"| {m} | {', '.join(methods[m]['datasets'])} | " + " | ".join(
             _relative(e[k]) if k in e else "-" for k in ("clean", "attacked")) + " |" for m, e in pooled]
-    per_attack = [(m, scope, name, c) for m, entry in methods.items()
-                  for scope, e in [*[(d, entry["per_dataset"][d]) for d in entry["datasets"]],
-                                   *([(f"pooled over {len(entry['datasets'])} datasets", entry["pooled"])]
-                                     if entry["pooled"] else [])]
+    per_attack = [(m, scope, name, c) for m, entry in methods.items() for scope, e in _scopes(entry)
                   for name, c in e.get("per_attack", {}).items()]
     if per_attack:
         lines += ["", "## Per attack, at every eps", "",
